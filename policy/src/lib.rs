@@ -1,0 +1,49 @@
+//! The policy side of geopredict-eval: what a policy receives, what it returns, and the
+//! policies themselves. Nothing here knows about simulators; the harness turns simulator
+//! observations into [`PolicyObservation`]s through the evaluation protocol.
+//!
+//! Main types: [`Policy`] (the trait every policy implements), [`PolicyObservation`],
+//! [`PolicyOutput`], and [`ZeroPolicy`].
+
+mod zero;
+
+pub use zero::ZeroPolicy;
+
+/// One camera image as the policy is fed it (after the protocol's image transform).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyImage {
+    /// Model-side camera key, e.g. `base_0_rgb` or `left_wrist_0_rgb` (pi0's names).
+    pub key: String,
+    pub height: usize,
+    pub width: usize,
+    /// Row-major HxWx3 RGB bytes.
+    pub rgb: Vec<u8>,
+}
+
+/// Everything a policy sees for one environment at one replanning point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyObservation {
+    pub images: Vec<PolicyImage>,
+    /// Robot state as the protocol defines it (LIBERO openpi: 8-D eef pos, axis-angle, gripper).
+    pub state: Vec<f32>,
+    /// The task instruction.
+    pub prompt: String,
+    /// Seed for this request's sampling noise. The harness derives it from (episode, replan
+    /// index), so results do not depend on worker count, batching or request order.
+    pub noise_seed: u64,
+}
+
+/// What a policy returns for one observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyOutput {
+    /// Action chunk, `[horizon][action_dim]`, in the robot's action space (LIBERO: 7-D).
+    pub actions: Vec<Vec<f32>>,
+}
+
+/// A policy: a batch of observations in, one action chunk per observation out.
+pub trait Policy: Send {
+    /// Short name stamped on results, e.g. `zero` or `pi0`.
+    fn name(&self) -> &str;
+    /// Computes one output per observation, in order.
+    fn infer(&mut self, batch: &[PolicyObservation]) -> anyhow::Result<Vec<PolicyOutput>>;
+}
