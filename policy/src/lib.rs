@@ -5,6 +5,14 @@
 //! Main types: [`Policy`] (the trait every policy implements), [`PolicyObservation`],
 //! [`PolicyOutput`], and [`ZeroPolicy`].
 
+pub mod checkpoint;
+pub mod config;
+pub mod gemma;
+pub mod golden;
+pub mod layers;
+pub mod masks;
+pub mod pi0;
+pub mod siglip;
 mod zero;
 
 pub use zero::ZeroPolicy;

@@ -1,0 +1,170 @@
+//! Loading pi0 weights from safetensors, whatever the naming layout.
+//!
+//! Every tensor name is mapped to one canonical layout (openpi's PyTorch conversion, no
+//! prefix), so the model code has one set of `vb.pp` names:
+//! * lerobot: leading `model.` stripped;
+//! * old lerobot (transformers 4.48): `paligemma.language_model.model.` →
+//!   `paligemma.model.language_model.`, `paligemma.{vision_tower,multi_modal_projector}` →
+//!   `paligemma.model.…`;
+//! * tied embeddings: `language_model.embed_tokens.weight` falls back to
+//!   `paligemma.lm_head.weight`; the action expert's unused `lm_head` is dropped;
+//! * bf16/f16 tensors are promoted to f32 (all compute is f32 on CPU).
+//!
+//! Lookups go through [`Weights`], a `SimpleBackend` whose errors name the tensor with the
+//! expected and found shape.
+
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::VarBuilder;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+const PG: &str = "paligemma_with_expert.paligemma.";
+const LM_EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+
+/// Maps a checkpoint name to the canonical one; `None` for tensors pi0 never reads.
+pub fn canonical_name(raw: &str) -> Option<String> {
+    let name = raw.strip_prefix("model.").unwrap_or(raw);
+    let name = if let Some(rest) = name.strip_prefix(PG) {
+        let rest = if let Some(r) = rest.strip_prefix("language_model.model.") {
+            format!("model.language_model.{r}")
+        } else if let Some(r) = rest.strip_prefix("language_model.lm_head.") {
+            format!("lm_head.{r}")
+        } else if rest.starts_with("vision_tower.") || rest.starts_with("multi_modal_projector.") {
+            format!("model.{rest}")
+        } else {
+            rest.to_string()
+        };
+        format!("{PG}{rest}")
+    } else {
+        name.to_string()
+    };
+    (name != EXPERT_LM_HEAD).then_some(name)
+}
+
+/// The `*.safetensors` files of a checkpoint directory, sorted (sharded checkpoints).
+pub fn safetensors_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| anyhow::anyhow!("reading checkpoint dir {}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    files.sort();
+    anyhow::ensure!(!files.is_empty(), "no *.safetensors file in {}", dir.display());
+    Ok(files)
+}
+
+/// Canonically named f32 tensors of a checkpoint.
+#[derive(Debug, Clone, Default)]
+pub struct Weights {
+    tensors: HashMap<String, Tensor>,
+}
+
+impl Weights {
+    /// Loads the given safetensors files (later files do not override earlier names).
+    pub fn load(files: &[PathBuf], dev: &Device) -> anyhow::Result<Self> {
+        let mut raw = HashMap::new();
+        for f in files {
+            let ts = candle_core::safetensors::load(f, dev)
+                .map_err(|e| anyhow::anyhow!("reading {}: {e}", f.display()))?;
+            raw.extend(ts);
+        }
+        Self::from_raw(raw)
+    }
+
+    /// Applies the name mapping, the tied-embedding fallback and f32 promotion.
+    pub fn from_raw(raw: HashMap<String, Tensor>) -> anyhow::Result<Self> {
+        let mut tensors = HashMap::with_capacity(raw.len());
+        for (name, t) in raw {
+            let Some(canon) = canonical_name(&name) else { continue };
+            let t = if t.dtype() == DType::F32 { t } else { t.to_dtype(DType::F32)? };
+            if let Some(_prev) = tensors.insert(canon.clone(), t) {
+                anyhow::bail!("checkpoint holds `{canon}` twice (under two name layouts?)");
+            }
+        }
+        if !tensors.contains_key(LM_EMBED) {
+            if let Some(head) = tensors.get(LM_HEAD).cloned() {
+                tensors.insert(LM_EMBED.to_string(), head);
+            }
+        }
+        tensors.remove(LM_HEAD);
+        Ok(Self { tensors })
+    }
+
+    pub fn len(&self) -> usize {
+        self.tensors.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.tensors.is_empty()
+    }
+
+    pub fn into_var_builder(self, dev: &Device) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(self), DType::F32, dev.clone())
+    }
+}
+
+impl SimpleBackend for Weights {
+    fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let t = self.get_unchecked(name, dtype, dev).map_err(|_| {
+            candle_core::Error::Msg(format!("checkpoint tensor `{name}` is missing (expected shape {:?})", s.dims()))
+        })?;
+        if t.shape() != &s {
+            return Err(candle_core::Error::Msg(format!(
+                "checkpoint tensor `{name}` has shape {:?}, expected {:?}",
+                t.dims(),
+                s.dims()
+            )));
+        }
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        match self.tensors.get(name) {
+            Some(t) => t.to_dtype(dtype)?.to_device(dev),
+            None => Err(candle_core::Error::Msg(format!("checkpoint tensor `{name}` is missing"))),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn all_layouts_map_to_the_canonical_names() {
+        let canon = "paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.up_proj.weight";
+        assert_eq!(canonical_name(canon).unwrap(), canon);
+        assert_eq!(canonical_name(&format!("model.{canon}")).unwrap(), canon);
+        let old = "model.paligemma_with_expert.paligemma.language_model.model.layers.0.mlp.up_proj.weight";
+        assert_eq!(canonical_name(old).unwrap(), canon);
+        let v = "paligemma_with_expert.paligemma.vision_tower.vision_model.post_layernorm.bias";
+        assert_eq!(canonical_name(v).unwrap(), "paligemma_with_expert.paligemma.model.vision_tower.vision_model.post_layernorm.bias");
+        assert_eq!(canonical_name("model.state_proj.weight").unwrap(), "state_proj.weight");
+        assert!(canonical_name("model.paligemma_with_expert.gemma_expert.lm_head.weight").is_none());
+        assert_eq!(canonical_name("paligemma_with_expert.paligemma.language_model.lm_head.weight").unwrap(), LM_HEAD);
+    }
+
+    #[test]
+    fn tied_embedding_falls_back_to_lm_head_and_bf16_is_promoted() {
+        let dev = Device::Cpu;
+        let head = Tensor::arange(0f32, 6., &dev).unwrap().reshape((3, 2)).unwrap();
+        let mut raw = HashMap::new();
+        raw.insert(format!("model.{LM_HEAD}"), head.to_dtype(DType::BF16).unwrap());
+        let w = Weights::from_raw(raw).unwrap();
+        let vb = w.into_var_builder(&dev);
+        let got = vb.get((3, 2), LM_EMBED).unwrap();
+        assert_eq!(got.dtype(), DType::F32);
+        assert_eq!(got.to_vec2::<f32>().unwrap(), head.to_vec2::<f32>().unwrap());
+        let err = vb.get((2, 3), LM_EMBED).unwrap_err().to_string();
+        assert!(err.contains(LM_EMBED) && err.contains("[3, 2]") && err.contains("[2, 3]"), "{err}");
+        let err = vb.get(4, "state_proj.bias").unwrap_err().to_string();
+        assert!(err.contains("`state_proj.bias` is missing"), "{err}");
+    }
+}

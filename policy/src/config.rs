@@ -1,0 +1,258 @@
+//! pi0 model dimensions, read from the `config.json` that sits next to the weights.
+//!
+//! The JSON format is the one of `shared/golden/pi0_tiny/config.json` (sections `vision`,
+//! `paligemma_lm`, `action_expert` plus the pi0 head sizes); unknown keys are ignored so the
+//! golden file's provenance fields do not break loading. [`Config::pi0_paper`] gives the
+//! paper-scale dims (So400m/14 + gemma_2b + gemma_300m) and [`Config::flops_per_chunk`] the
+//! cost of one action chunk.
+
+use serde::Deserialize;
+use std::path::Path;
+
+/// SigLIP vision tower (big_vision ViT, no pooling head).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct VisionConfig {
+    pub width: usize,
+    pub depth: usize,
+    pub num_heads: usize,
+    pub mlp_dim: usize,
+    pub patch_size: usize,
+    pub image_size: usize,
+    #[serde(default = "default_eps")]
+    pub layer_norm_eps: f64,
+}
+
+/// One Gemma stack (the PaliGemma LM or the action expert).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct GemmaConfig {
+    pub width: usize,
+    pub depth: usize,
+    pub mlp_dim: usize,
+    pub num_heads: usize,
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+    /// Only the PaliGemma LM has an embedding table.
+    #[serde(default)]
+    pub vocab_size: usize,
+    #[serde(default = "default_eps")]
+    pub rms_norm_eps: f64,
+    #[serde(default = "default_rope")]
+    pub rope_max_wavelength: f64,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct TimePosembConfig {
+    #[serde(default = "default_min_period")]
+    pub min_period: f64,
+    #[serde(default = "default_max_period")]
+    pub max_period: f64,
+}
+
+impl Default for TimePosembConfig {
+    fn default() -> Self {
+        Self { min_period: default_min_period(), max_period: default_max_period() }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct Config {
+    pub vision: VisionConfig,
+    pub paligemma_lm: GemmaConfig,
+    pub action_expert: GemmaConfig,
+    #[serde(default = "default_action_dim")]
+    pub action_dim: usize,
+    #[serde(default = "default_horizon")]
+    pub action_horizon: usize,
+    #[serde(default = "default_max_token_len")]
+    pub max_token_len: usize,
+    #[serde(default = "default_steps")]
+    pub num_denoising_steps: usize,
+    #[serde(default)]
+    pub time_posemb: TimePosembConfig,
+    #[serde(default = "default_image_keys")]
+    pub image_keys: Vec<String>,
+}
+
+fn default_eps() -> f64 {
+    1e-6
+}
+fn default_rope() -> f64 {
+    10_000.0
+}
+fn default_min_period() -> f64 {
+    4e-3
+}
+fn default_max_period() -> f64 {
+    4.0
+}
+fn default_action_dim() -> usize {
+    32
+}
+fn default_horizon() -> usize {
+    50
+}
+fn default_max_token_len() -> usize {
+    48
+}
+fn default_steps() -> usize {
+    10
+}
+fn default_image_keys() -> Vec<String> {
+    ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"].iter().map(|s| s.to_string()).collect()
+}
+
+impl Config {
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+        let cfg: Config = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("parsing {}: {e}", path.display()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The joint attention needs both experts to agree on the head layout.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let (lm, ex) = (&self.paligemma_lm, &self.action_expert);
+        anyhow::ensure!(
+            lm.num_heads == ex.num_heads && lm.num_kv_heads == ex.num_kv_heads && lm.head_dim == ex.head_dim,
+            "PaliGemma LM and action expert must share heads/kv_heads/head_dim"
+        );
+        anyhow::ensure!(lm.num_heads % lm.num_kv_heads == 0, "num_heads must be a multiple of num_kv_heads");
+        anyhow::ensure!(self.vision.width % self.vision.num_heads == 0, "vision width not divisible by heads");
+        anyhow::ensure!(self.vision.image_size % self.vision.patch_size == 0, "image_size % patch_size != 0");
+        anyhow::ensure!(self.action_expert.width % 2 == 0, "time embedding needs an even expert width");
+        anyhow::ensure!(lm.vocab_size > 0, "paligemma_lm.vocab_size missing");
+        Ok(())
+    }
+
+    pub fn num_patches(&self) -> usize {
+        (self.vision.image_size / self.vision.patch_size).pow(2)
+    }
+
+    pub fn prefix_len(&self) -> usize {
+        self.image_keys.len() * self.num_patches() + self.max_token_len
+    }
+
+    pub fn suffix_len(&self) -> usize {
+        1 + self.action_horizon
+    }
+
+    /// openpi pi0 at paper scale: SigLIP So400m/14 @224, gemma_2b, gemma_300m.
+    pub fn pi0_paper() -> Self {
+        let gemma = |width, depth, mlp_dim, vocab_size| GemmaConfig {
+            width,
+            depth,
+            mlp_dim,
+            num_heads: 8,
+            num_kv_heads: 1,
+            head_dim: 256,
+            vocab_size,
+            rms_norm_eps: 1e-6,
+            rope_max_wavelength: 10_000.0,
+        };
+        Config {
+            vision: VisionConfig {
+                width: 1152,
+                depth: 27,
+                num_heads: 16,
+                mlp_dim: 4304,
+                patch_size: 14,
+                image_size: 224,
+                layer_norm_eps: 1e-6,
+            },
+            paligemma_lm: gemma(2048, 18, 16384, 257_152),
+            action_expert: gemma(1024, 18, 4096, 0),
+            action_dim: 32,
+            action_horizon: 50,
+            max_token_len: 48,
+            num_denoising_steps: 10,
+            time_posemb: TimePosembConfig::default(),
+            image_keys: default_image_keys(),
+        }
+    }
+
+    /// Floating-point operations (2 per multiply-add) of one action chunk at batch 1:
+    /// vision towers + projector, the LM prefix pass, and the expert denoising steps
+    /// (suffix tokens attending the cached prefix). Norms, softmax and RoPE are ignored.
+    pub fn flops_per_chunk(&self) -> FlopCount {
+        let v = &self.vision;
+        let p = self.num_patches() as f64;
+        let cams = self.image_keys.len() as f64;
+        let vw = v.width as f64;
+        let patch_in = (3 * v.patch_size * v.patch_size) as f64;
+        let vision_layer = 4.0 * vw * vw + 2.0 * vw * v.mlp_dim as f64 + 2.0 * p * vw;
+        let vision_macs = cams * p * (patch_in * vw + v.depth as f64 * vision_layer)
+            + cams * p * vw * self.paligemma_lm.width as f64;
+
+        let gemma_layer = |g: &GemmaConfig, keys: f64| {
+            let (w, h, kv, d) = (g.width as f64, g.num_heads as f64, g.num_kv_heads as f64, g.head_dim as f64);
+            let proj = w * h * d * 2.0 + 2.0 * w * kv * d;
+            let mlp = 3.0 * w * g.mlp_dim as f64;
+            let attn = 2.0 * keys * h * d;
+            proj + mlp + attn
+        };
+        let prefix = self.prefix_len() as f64;
+        let lm = &self.paligemma_lm;
+        let prefix_macs = prefix * lm.depth as f64 * gemma_layer(lm, prefix);
+
+        let ex = &self.action_expert;
+        let suffix = self.suffix_len() as f64;
+        let ew = ex.width as f64;
+        let ad = self.action_dim as f64;
+        let heads = suffix * ad * ew + self.action_horizon as f64 * (2.0 * ew * ew + ew * ew + ew * ad);
+        let step_macs = suffix * ex.depth as f64 * gemma_layer(ex, prefix + suffix) + heads;
+        let expert_macs = self.num_denoising_steps as f64 * step_macs;
+        FlopCount { vision: 2.0 * vision_macs, prefix: 2.0 * prefix_macs, expert: 2.0 * expert_macs }
+    }
+}
+
+/// FLOPs of one action chunk, by stage.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlopCount {
+    /// SigLIP on every camera plus the projector.
+    pub vision: f64,
+    /// PaliGemma LM over the prefix (filling the KV cache).
+    pub prefix: f64,
+    /// All denoising steps of the action expert.
+    pub expert: f64,
+}
+
+impl FlopCount {
+    pub fn total(&self) -> f64 {
+        self.vision + self.prefix + self.expert
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_config_costs_about_4_4_tflop_per_chunk() {
+        let f = Config::pi0_paper().flops_per_chunk();
+        // pi0.md: SigLIP 0.66, LM prefix 3.33, expert 10 steps 0.38, ~4.4 TFLOP in all.
+        assert!((f.vision / 1e12 - 0.66).abs() < 0.02, "vision {}", f.vision / 1e12);
+        assert!((f.prefix / 1e12 - 3.33).abs() < 0.03, "prefix {}", f.prefix / 1e12);
+        assert!((f.expert / 1e12 - 0.38).abs() < 0.02, "expert {}", f.expert / 1e12);
+        assert!((f.total() / 1e12 - 4.4).abs() < 0.1, "total {}", f.total() / 1e12);
+    }
+
+    #[test]
+    fn golden_config_parses_with_tiny_dims() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/pi0_tiny");
+        let cfg = Config::from_file(&dir.join("config.json")).unwrap();
+        assert_eq!(cfg.vision.width, 192);
+        assert_eq!(cfg.paligemma_lm.vocab_size, 1024);
+        assert_eq!(cfg.prefix_len(), 816);
+        assert_eq!(cfg.suffix_len(), 51);
+        assert!(cfg.flops_per_chunk().total() < Config::pi0_paper().flops_per_chunk().total() / 100.0);
+    }
+
+    #[test]
+    fn mismatched_head_layout_is_rejected() {
+        let mut cfg = Config::pi0_paper();
+        cfg.action_expert.head_dim = 128;
+        assert!(cfg.validate().is_err());
+    }
+}

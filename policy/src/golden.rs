@@ -1,0 +1,177 @@
+//! Checks the model against a golden directory of the `pi0_tiny` format: `config.json`,
+//! `pi0_tiny.safetensors` (weights) and `pi0_tiny_io.safetensors` (inputs and the outputs of the
+//! original JAX pi0). Dims come from the directory's `config.json`, so a golden set of any size
+//! with the same tensor names is checked the same way.
+
+use crate::checkpoint::Weights;
+use crate::config::Config;
+use crate::pi0::{Pi0, Pi0Inputs};
+use anyhow::{anyhow, Context};
+use candle_core::{DType, Device, Tensor};
+use safetensors::{Dtype, SafeTensors};
+use std::fmt;
+use std::path::Path;
+
+/// Absolute tolerance of every output (see the golden README: float32 port vs JAX).
+pub const TOLERANCE: f32 = 1e-4;
+
+#[derive(Debug, Clone)]
+pub struct GoldenLine {
+    pub name: String,
+    pub max_abs_err: f32,
+}
+
+#[derive(Debug, Clone)]
+pub struct GoldenReport {
+    pub lines: Vec<GoldenLine>,
+}
+
+impl GoldenReport {
+    pub fn all_within(&self) -> bool {
+        self.lines.iter().all(|l| l.max_abs_err <= TOLERANCE)
+    }
+
+    pub fn get(&self, name: &str) -> Option<f32> {
+        self.lines.iter().find(|l| l.name == name).map(|l| l.max_abs_err)
+    }
+}
+
+impl fmt::Display for GoldenReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let width = self.lines.iter().map(|l| l.name.len()).max().unwrap_or(0);
+        for l in &self.lines {
+            let flag = if l.max_abs_err <= TOLERANCE { "" } else { "  OVER" };
+            writeln!(f, "{:width$}  max_abs_err={:.3e}{flag}", l.name, l.max_abs_err)?;
+        }
+        let ok = self.lines.iter().filter(|l| l.max_abs_err <= TOLERANCE).count();
+        write!(f, "golden: {ok} of {} outputs within {TOLERANCE:e}", self.lines.len())
+    }
+}
+
+/// Typed access to `pi0_tiny_io.safetensors` (bool and i32 tensors included, which candle's
+/// loader does not read).
+struct Io<'a> {
+    st: SafeTensors<'a>,
+    dev: &'a Device,
+}
+
+impl Io<'_> {
+    fn view(&self, name: &str) -> anyhow::Result<safetensors::tensor::TensorView<'_>> {
+        self.st.tensor(name).map_err(|e| anyhow!("golden io tensor `{name}`: {e}"))
+    }
+
+    fn f32(&self, name: &str) -> anyhow::Result<Tensor> {
+        let v = self.view(name)?;
+        anyhow::ensure!(v.dtype() == Dtype::F32, "golden `{name}` is {:?}, expected F32", v.dtype());
+        let data: Vec<f32> = v.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        Ok(Tensor::from_vec(data, v.shape(), self.dev)?)
+    }
+
+    fn bools(&self, name: &str) -> anyhow::Result<Vec<bool>> {
+        let v = self.view(name)?;
+        anyhow::ensure!(v.dtype() == Dtype::BOOL, "golden `{name}` is {:?}, expected BOOL", v.dtype());
+        Ok(v.data().iter().map(|&b| b != 0).collect())
+    }
+
+    fn rows(&self, name: &str) -> anyhow::Result<Vec<Vec<bool>>> {
+        let cols = *self.view(name)?.shape().last().unwrap_or(&1);
+        Ok(self.bools(name)?.chunks(cols).map(|c| c.to_vec()).collect())
+    }
+
+    fn tokens(&self, name: &str) -> anyhow::Result<Tensor> {
+        let v = self.view(name)?;
+        anyhow::ensure!(v.dtype() == Dtype::I32, "golden `{name}` is {:?}, expected I32", v.dtype());
+        let data: Vec<u32> = v.data().chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as u32).collect();
+        Ok(Tensor::from_vec(data, v.shape(), self.dev)?)
+    }
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> anyhow::Result<f32> {
+    anyhow::ensure!(a.dims() == b.dims(), "shape {:?} vs golden {:?}", a.dims(), b.dims());
+    Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?)
+}
+
+/// Max abs error over rows `[B, L, ..]` where `valid[b][l]`.
+fn max_abs_valid(a: &Tensor, b: &Tensor, valid: &[Vec<bool>]) -> anyhow::Result<f32> {
+    anyhow::ensure!(a.dims() == b.dims(), "shape {:?} vs golden {:?}", a.dims(), b.dims());
+    let d = (a - b)?.abs()?;
+    let (bs, l) = (d.dim(0)?, d.dim(1)?);
+    let per_row = d.reshape((bs, l, ()))?.max(2)?.to_vec2::<f32>()?;
+    let mut m = 0f32;
+    for (row, v) in per_row.iter().zip(valid) {
+        for (e, &ok) in row.iter().zip(v) {
+            if ok {
+                m = m.max(*e);
+            }
+        }
+    }
+    Ok(m)
+}
+
+/// Runs every reference computation and returns one line per output.
+pub fn run(dir: &Path) -> anyhow::Result<GoldenReport> {
+    let dev = Device::Cpu;
+    let cfg = Config::from_file(&dir.join("config.json"))?;
+    let weights = Weights::load(&[dir.join("pi0_tiny.safetensors")], &dev)?;
+    let model = Pi0::new(&cfg, weights.into_var_builder(&dev)).context("building pi0 from the golden weights")?;
+    let bytes = std::fs::read(dir.join("pi0_tiny_io.safetensors")).context("reading pi0_tiny_io.safetensors")?;
+    let io = Io { st: SafeTensors::deserialize(&bytes)?, dev: &dev };
+
+    let inputs = Pi0Inputs {
+        images: cfg.image_keys.iter().map(|k| io.f32(&format!("image.{k}"))).collect::<anyhow::Result<_>>()?,
+        image_masks: cfg.image_keys.iter().map(|k| io.bools(&format!("image_mask.{k}"))).collect::<anyhow::Result<_>>()?,
+        tokens: io.tokens("tokenized_prompt")?,
+        token_mask: io.rows("tokenized_prompt_mask")?,
+        state: io.f32("state")?,
+    };
+    let noise = io.f32("noise")?;
+    let b = noise.dim(0)?;
+    let mut lines = Vec::new();
+    let mut push = |name: &str, err: f32| lines.push(GoldenLine { name: name.to_string(), max_abs_err: err });
+
+    let prefix = model.embed_prefix(&inputs)?;
+    for (k, tok) in cfg.image_keys.iter().zip(&prefix.img_tokens) {
+        let name = format!("img_tokens.{k}");
+        push(&name, max_abs(tok, &io.f32(&name)?)?);
+    }
+    push("prefix_embs", max_abs(&prefix.embs, &io.f32("prefix_embs")?)?);
+    let golden_valid = io.rows("prefix_pad_mask")?;
+    anyhow::ensure!(golden_valid == prefix.valid, "prefix pad mask differs from golden `prefix_pad_mask`");
+    anyhow::ensure!(io.bools("prefix_ar_mask")? == prefix.ar, "prefix ar mask differs from golden");
+    anyhow::ensure!(io.bools("suffix_ar_mask")? == model.suffix_ar(), "suffix ar mask differs from golden");
+
+    let st = model.prepare_from_prefix(&prefix, &inputs.state)?;
+    push("prefix_out", max_abs_valid(&st.prefix_out, &io.f32("prefix_out")?, &prefix.valid)?);
+    push("kv_cache_k", max_abs(&Tensor::stack(&st.cache.k, 0)?, &io.f32("kv_cache_k")?)?);
+    push("kv_cache_v", max_abs(&Tensor::stack(&st.cache.v, 0)?, &io.f32("kv_cache_v")?)?);
+    let suffix = model.embed_suffix(&inputs.state, &noise, &vec![1.0; b])?;
+    push("suffix_embs_t1", max_abs(&suffix, &io.f32("suffix_embs_t1")?)?);
+    push("v_t_at_t1", max_abs(&model.velocity(&st, &noise, 1.0)?, &io.f32("v_t_at_t1")?)?);
+    push("sampled_actions", max_abs(&model.denoise(&st, &noise)?, &io.f32("sampled_actions")?)?);
+
+    let time: Vec<f32> = io.f32("time")?.to_dtype(DType::F32)?.to_vec1()?;
+    let loss = model.compute_loss(&inputs, &noise, &io.f32("actions")?, &time)?;
+    push("loss_v_t", max_abs(&loss.v_t, &io.f32("loss_v_t")?)?);
+    push("loss_elementwise", max_abs(&loss.elementwise, &io.f32("loss_elementwise")?)?);
+    push("loss", max_abs(&loss.loss, &io.f32("loss")?)?);
+    Ok(GoldenReport { lines })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn report_counts_outputs_within_tolerance() {
+        let r = GoldenReport {
+            lines: vec![
+                GoldenLine { name: "a".into(), max_abs_err: 1e-6 },
+                GoldenLine { name: "bb".into(), max_abs_err: 2e-3 },
+            ],
+        };
+        assert!(!r.all_within());
+        let text = r.to_string();
+        assert!(text.lines().next().unwrap().starts_with("a   max_abs_err=1.000e-6"), "{text}");
+        assert!(text.ends_with("golden: 1 of 2 outputs within 1e-4"), "{text}");
+    }
+}
