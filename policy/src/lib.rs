@@ -3,7 +3,8 @@
 //! observations into [`PolicyObservation`]s through the evaluation protocol.
 //!
 //! Main types: [`Policy`] (the trait every policy implements), [`PolicyObservation`],
-//! [`PolicyOutput`], and [`ZeroPolicy`].
+//! [`PolicyOutput`], [`ZeroPolicy`] and [`Pi0Policy`] (pi0 in candle; modules `config`,
+//! `checkpoint`, `siglip`, `gemma`, `pi0`, `tokenizer`, `preprocess`, `golden`).
 
 pub mod checkpoint;
 pub mod config;
@@ -12,9 +13,13 @@ pub mod golden;
 pub mod layers;
 pub mod masks;
 pub mod pi0;
+mod policy;
+pub mod preprocess;
 pub mod siglip;
+pub mod tokenizer;
 mod zero;
 
+pub use policy::{noise_for_seed, Pi0Policy, ROBOT_ACTION_DIM};
 pub use zero::ZeroPolicy;
 
 /// One camera image as the policy is fed it (after the protocol's image transform).

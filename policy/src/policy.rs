@@ -1,0 +1,274 @@
+//! [`Pi0Policy`]: the pi0 model behind the harness's [`Policy`] trait.
+//!
+//! A checkpoint directory holds `config.json` (golden format), `*.safetensors` (any supported
+//! layout), optionally `norm_stats.json` and a SentencePiece `tokenizer.model`. One `infer`
+//! call runs the whole batch through one prefix pass and one set of denoising steps.
+
+use crate::checkpoint::{safetensors_files, Weights};
+use crate::config::Config;
+use crate::pi0::{Pi0, Pi0Inputs};
+use crate::preprocess::{image_to_model, pad_to, NormStats};
+use crate::tokenizer::{Tokenizer, TOKENIZER_FILES};
+use crate::{Policy, PolicyObservation, PolicyOutput};
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use std::path::Path;
+
+/// Action dims returned to the robot (LIBERO: 6-DoF delta + gripper).
+pub const ROBOT_ACTION_DIM: usize = 7;
+
+pub struct Pi0Policy {
+    pub model: Pi0,
+    pub norm_stats: Option<NormStats>,
+    pub tokenizer: Option<Tokenizer>,
+    /// Leading action dims returned (default [`ROBOT_ACTION_DIM`]).
+    pub robot_action_dim: usize,
+}
+
+/// Initial sampling noise `[horizon * action_dim]`, N(0,1), from its own seeded RNG so that a
+/// request's result does not depend on batching or order.
+pub fn noise_for_seed(seed: u64, horizon: usize, action_dim: usize) -> Vec<f32> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    (0..horizon * action_dim).map(|_| StandardNormal.sample(&mut rng)).collect()
+}
+
+impl Pi0Policy {
+    pub fn load(dir: &Path) -> Result<Self> {
+        let dev = Device::Cpu;
+        let cfg = Config::from_file(&dir.join("config.json"))?;
+        let weights = Weights::load(&safetensors_files(dir)?, &dev)?;
+        let model = Pi0::new(&cfg, weights.into_var_builder(&dev))
+            .with_context(|| format!("loading pi0 weights from {}", dir.display()))?;
+        let ns_path = dir.join("norm_stats.json");
+        let norm_stats = if ns_path.exists() { Some(NormStats::from_file(&ns_path)?) } else { None };
+        let tokenizer = Tokenizer::find_in(dir)?;
+        Ok(Self { model, norm_stats, tokenizer, robot_action_dim: ROBOT_ACTION_DIM })
+    }
+
+    fn tokens(&self, prompt: &str) -> Result<(Vec<u32>, Vec<bool>)> {
+        let len = self.model.cfg.max_token_len;
+        match &self.tokenizer {
+            Some(t) => Ok(t.tokenize_prompt(prompt, len)),
+            None if prompt.trim().is_empty() => {
+                // Gemma BOS alone; no tokenizer is needed to say nothing.
+                let mut ids = vec![0; len];
+                ids[0] = 2;
+                Ok((ids, (0..len).map(|i| i == 0).collect()))
+            }
+            None => anyhow::bail!(
+                "checkpoint has no tokenizer (looked for {TOKENIZER_FILES:?}); cannot tokenize prompt {prompt:?}"
+            ),
+        }
+    }
+
+    /// Builds the batched model inputs (images, masks, tokens, normalised padded state).
+    pub fn inputs(&self, batch: &[PolicyObservation]) -> Result<Pi0Inputs> {
+        let cfg = &self.model.cfg;
+        let dev = self.model.device();
+        let (b, size) = (batch.len(), cfg.vision.image_size);
+        let mut images = Vec::with_capacity(cfg.image_keys.len());
+        let mut image_masks = Vec::with_capacity(cfg.image_keys.len());
+        for key in &cfg.image_keys {
+            let mut data = Vec::with_capacity(b * size * size * 3);
+            let mut mask = Vec::with_capacity(b);
+            for obs in batch {
+                match obs.images.iter().find(|im| &im.key == key) {
+                    Some(im) => {
+                        anyhow::ensure!(im.rgb.len() == im.height * im.width * 3, "image {key}: {} bytes for {}x{}x3", im.rgb.len(), im.height, im.width);
+                        data.extend(image_to_model(&im.rgb, im.height, im.width, size));
+                        mask.push(true);
+                    }
+                    None => {
+                        data.extend(std::iter::repeat_n(-1.0f32, size * size * 3));
+                        mask.push(false);
+                    }
+                }
+            }
+            images.push(Tensor::from_vec(data, (b, size, size, 3), dev)?);
+            image_masks.push(mask);
+        }
+        let (mut ids, mut token_mask) = (Vec::new(), Vec::new());
+        let mut state = Vec::with_capacity(b * cfg.action_dim);
+        for obs in batch {
+            let (t, m) = self.tokens(&obs.prompt)?;
+            ids.extend(t);
+            token_mask.push(m);
+            let mut s = obs.state.clone();
+            if let Some(ns) = &self.norm_stats {
+                ns.state.normalize(&mut s);
+            }
+            state.extend(pad_to(&s, cfg.action_dim));
+        }
+        Ok(Pi0Inputs {
+            images,
+            image_masks,
+            tokens: Tensor::from_vec(ids, (b, cfg.max_token_len), dev)?,
+            token_mask,
+            state: Tensor::from_vec(state, (b, cfg.action_dim), dev)?,
+        })
+    }
+
+    /// `[B, horizon, action_dim]` noise, one seeded RNG per observation.
+    pub fn noise(&self, batch: &[PolicyObservation]) -> Result<Tensor> {
+        let cfg = &self.model.cfg;
+        let data: Vec<f32> = batch.iter().flat_map(|o| noise_for_seed(o.noise_seed, cfg.action_horizon, cfg.action_dim)).collect();
+        Ok(Tensor::from_vec(data, (batch.len(), cfg.action_horizon, cfg.action_dim), self.model.device())?)
+    }
+}
+
+impl Policy for Pi0Policy {
+    fn name(&self) -> &str {
+        "pi0"
+    }
+
+    fn infer(&mut self, batch: &[PolicyObservation]) -> Result<Vec<PolicyOutput>> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        let inputs = self.inputs(batch)?;
+        let actions = self.model.sample_actions(&inputs, &self.noise(batch)?)?;
+        let actions: Vec<Vec<Vec<f32>>> = actions.to_vec3()?;
+        let dim = self.robot_action_dim.min(self.model.cfg.action_dim);
+        Ok(actions
+            .into_iter()
+            .map(|chunk| PolicyOutput {
+                actions: chunk
+                    .into_iter()
+                    .map(|mut a| {
+                        if let Some(ns) = &self.norm_stats {
+                            ns.actions.unnormalize(&mut a);
+                        }
+                        a.truncate(dim);
+                        a
+                    })
+                    .collect(),
+            })
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::PolicyImage;
+    use std::collections::HashMap;
+    use std::path::PathBuf;
+
+    fn golden_dir() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/pi0_tiny")
+    }
+
+    fn golden_tensors() -> HashMap<String, Tensor> {
+        candle_core::safetensors::load(golden_dir().join("pi0_tiny.safetensors"), &Device::Cpu).unwrap()
+    }
+
+    /// A checkpoint dir with the golden config and the given tensors (plus optional extras).
+    fn write_ckpt(name: &str, tensors: &HashMap<String, Tensor>, tokenizer: bool) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("pi0-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::copy(golden_dir().join("config.json"), dir.join("config.json")).unwrap();
+        candle_core::safetensors::save(tensors, dir.join("model.safetensors")).unwrap();
+        if tokenizer {
+            std::fs::write(dir.join("tokenizer.model"), crate::tokenizer::tests::tiny_model_bytes()).unwrap();
+        }
+        dir
+    }
+
+    fn obs(seed: u64, prompt: &str) -> PolicyObservation {
+        let img = |key: &str, k: u8| PolicyImage {
+            key: key.into(),
+            height: 224,
+            width: 224,
+            rgb: (0..224 * 224 * 3).map(|i| ((i as u64 * 7 + seed * 13) % 251) as u8 ^ k).collect(),
+        };
+        PolicyObservation {
+            images: vec![img("base_0_rgb", 0), img("left_wrist_0_rgb", 5)],
+            state: (0..8).map(|i| i as f32 * 0.1 - seed as f32 * 0.05).collect(),
+            prompt: prompt.into(),
+            noise_seed: seed,
+        }
+    }
+
+    #[test]
+    fn lerobot_and_unprefixed_layouts_load_the_same_numbers() {
+        let plain = golden_tensors();
+        let lerobot: HashMap<String, Tensor> = plain.iter().map(|(k, v)| (format!("model.{k}"), v.clone())).collect();
+        let mut tied = lerobot.clone();
+        let emb = "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+        let table = tied.remove(emb).unwrap();
+        tied.insert("model.paligemma_with_expert.paligemma.lm_head.weight".into(), table.to_dtype(candle_core::DType::BF16).unwrap().to_dtype(candle_core::DType::F32).unwrap());
+        tied.insert("model.paligemma_with_expert.gemma_expert.lm_head.weight".into(), Tensor::zeros((7, 3), candle_core::DType::BF16, &Device::Cpu).unwrap());
+        let batch = [obs(1, ""), obs(2, "")];
+        let mut outs = Vec::new();
+        for (name, t) in [("plain", &plain), ("lerobot", &lerobot), ("tied", &tied)] {
+            let mut p = Pi0Policy::load(&write_ckpt(name, t, false)).unwrap();
+            outs.push(p.infer(&batch).unwrap());
+        }
+        assert_eq!(outs[0], outs[1], "lerobot `model.` layout differs");
+        // The tied table went through bf16, so only closeness is expected there.
+        let a = &outs[0][0].actions;
+        let b = &outs[2][0].actions;
+        assert!(a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| (x - y).abs() < 0.05));
+        assert_eq!(a.len(), 50);
+        assert!(a.iter().all(|row| row.len() == ROBOT_ACTION_DIM));
+    }
+
+    #[test]
+    fn missing_or_misshaped_tensor_is_one_error_naming_it() {
+        let name = "paligemma_with_expert.gemma_expert.model.layers.2.mlp.up_proj.weight";
+        let mut t = golden_tensors();
+        t.remove(name);
+        let err = format!("{:#}", Pi0Policy::load(&write_ckpt("missing", &t, false)).err().unwrap());
+        assert!(err.contains(name) && err.contains("missing") && err.contains("[128, 64]"), "{err}");
+
+        let mut t = golden_tensors();
+        t.insert(name.into(), Tensor::zeros((64, 128), candle_core::DType::F32, &Device::Cpu).unwrap());
+        let err = format!("{:#}", Pi0Policy::load(&write_ckpt("reshaped", &t, false)).err().unwrap());
+        assert!(err.contains(name) && err.contains("[64, 128]") && err.contains("expected [128, 64]"), "{err}");
+    }
+
+    #[test]
+    fn results_do_not_depend_on_batching_and_prompts_need_a_tokenizer() {
+        let dir = write_ckpt("tok", &golden_tensors(), true);
+        let mut p = Pi0Policy::load(&dir).unwrap();
+        let (a, b) = (obs(3, "pick up the bowl"), obs(4, "pick_up the\nbowl"));
+        let both = p.infer(&[a.clone(), b.clone()]).unwrap();
+        let alone = p.infer(&[b.clone()]).unwrap();
+        let diff = both[1].actions.iter().flatten().zip(alone[0].actions.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(diff < 1e-4, "batching changed the result by {diff}");
+        assert_ne!(both[0], both[1]);
+        let (ids, mask) = p.tokens("pick up the bowl").unwrap();
+        assert_eq!(ids[0], 2);
+        assert_eq!(mask.iter().filter(|&&m| m).count(), 6);
+
+        let mut no_tok = Pi0Policy::load(&write_ckpt("notok", &golden_tensors(), false)).unwrap();
+        let err = no_tok.infer(&[a]).unwrap_err().to_string();
+        assert!(err.contains("no tokenizer") && err.contains("pick up the bowl"), "{err}");
+    }
+
+    #[test]
+    fn noise_is_standard_normal_and_seeded() {
+        let n = noise_for_seed(7, 50, 32);
+        assert_eq!(n, noise_for_seed(7, 50, 32));
+        assert_ne!(n, noise_for_seed(8, 50, 32));
+        let mean = n.iter().sum::<f32>() / n.len() as f32;
+        let var = n.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n.len() as f32;
+        assert!(mean.abs() < 0.1 && (var - 1.0).abs() < 0.1, "{mean} {var}");
+    }
+
+    #[test]
+    fn norm_stats_apply_to_state_and_actions() {
+        let dir = write_ckpt("ns", &golden_tensors(), false);
+        let mut p = Pi0Policy::load(&dir).unwrap();
+        let raw = p.infer(&[obs(5, "")]).unwrap();
+        std::fs::write(dir.join("norm_stats.json"), r#"{"norm_stats": {"state": {"mean": [0,0,0,0,0,0,0,0], "std": [1,1,1,1,1,1,1,1]},
+            "actions": {"mean": [10,0,0,0,0,0,0], "std": [2,1,1,1,1,1,1]}}}"#).unwrap();
+        let mut p = Pi0Policy::load(&dir).unwrap();
+        let scaled = p.infer(&[obs(5, "")]).unwrap();
+        let (r, s) = (raw[0].actions[3][0], scaled[0].actions[3][0]);
+        assert!((s - (r * (2.0 + 1e-6) + 10.0)).abs() < 1e-3, "{r} -> {s}");
+    }
+}

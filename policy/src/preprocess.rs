@@ -1,0 +1,129 @@
+//! Observation → pi0 input conventions (openpi): resize-with-pad to the model's image size,
+//! `u8/255*2-1`, camera masks, state/action normalisation with `norm_stats.json`, padding of
+//! state to the model's action dim and unpadding of the action chunk.
+
+use serde::Deserialize;
+use std::path::Path;
+
+/// `mean`/`std` of one quantity (q01/q99 are read but pi0 does not use them).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct Stats {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl Stats {
+    /// `(x - mean) / (std + 1e-6)` on the dims the stats cover.
+    pub fn normalize(&self, x: &mut [f32]) {
+        for (i, v) in x.iter_mut().enumerate().take(self.mean.len().min(self.std.len())) {
+            *v = (*v - self.mean[i]) / (self.std[i] + 1e-6);
+        }
+    }
+
+    pub fn unnormalize(&self, x: &mut [f32]) {
+        for (i, v) in x.iter_mut().enumerate().take(self.mean.len().min(self.std.len())) {
+            *v = *v * (self.std[i] + 1e-6) + self.mean[i];
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+pub struct NormStats {
+    pub state: Stats,
+    pub actions: Stats,
+}
+
+#[derive(Deserialize)]
+struct NormStatsFile {
+    norm_stats: NormStats,
+}
+
+impl NormStats {
+    /// Reads openpi's `{"norm_stats": {"state": {...}, "actions": {...}}}`.
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)?;
+        let f: NormStatsFile =
+            serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("parsing {}: {e}", path.display()))?;
+        Ok(f.norm_stats)
+    }
+}
+
+/// Zero-pads (or truncates) to `dim`.
+pub fn pad_to(x: &[f32], dim: usize) -> Vec<f32> {
+    let mut v = x.to_vec();
+    v.resize(dim, 0.0);
+    v
+}
+
+/// Resize-with-pad to `size x size` (aspect ratio kept, centred, pad value -1 after scaling),
+/// bilinear (half-pixel centres), and `u8/255*2-1`. Returns HxWx3 f32. An image that already
+/// has the target size is only rescaled, as in openpi.
+pub fn image_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> Vec<f32> {
+    let to_f = |b: u8| b as f32 / 255.0 * 2.0 - 1.0;
+    if height == size && width == size {
+        return rgb.iter().map(|&b| to_f(b)).collect();
+    }
+    let ratio = (width as f64 / size as f64).max(height as f64 / size as f64);
+    let (rh, rw) = (((height as f64 / ratio) as usize).max(1), ((width as f64 / ratio) as usize).max(1));
+    let (top, left) = ((size - rh) / 2, (size - rw) / 2);
+    let mut out = vec![-1.0f32; size * size * 3];
+    let px = |y: usize, x: usize, c: usize| rgb[(y * width + x) * 3 + c] as f32;
+    for y in 0..rh {
+        let sy = ((y as f64 + 0.5) * height as f64 / rh as f64 - 0.5).clamp(0.0, (height - 1) as f64);
+        let (y0, fy) = (sy.floor() as usize, (sy - sy.floor()) as f32);
+        let y1 = (y0 + 1).min(height - 1);
+        for x in 0..rw {
+            let sx = ((x as f64 + 0.5) * width as f64 / rw as f64 - 0.5).clamp(0.0, (width - 1) as f64);
+            let (x0, fx) = (sx.floor() as usize, (sx - sx.floor()) as f32);
+            let x1 = (x0 + 1).min(width - 1);
+            for c in 0..3 {
+                let top_v = px(y0, x0, c) * (1.0 - fx) + px(y0, x1, c) * fx;
+                let bot_v = px(y1, x0, c) * (1.0 - fx) + px(y1, x1, c) * fx;
+                let v = (top_v * (1.0 - fy) + bot_v * fy).round().clamp(0.0, 255.0);
+                out[((top + y) * size + left + x) * 3 + c] = to_f(v as u8);
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn normalisation_round_trips_and_uses_std_plus_eps() {
+        let s = Stats { mean: vec![1.0, 2.0], std: vec![2.0, 0.0] };
+        let mut x = vec![3.0, 2.0, 5.0];
+        s.normalize(&mut x);
+        assert!((x[0] - 2.0 / (2.0 + 1e-6)).abs() < 1e-6);
+        assert_eq!(x[1], 0.0);
+        assert_eq!(x[2], 5.0); // dims beyond the stats are untouched (padding)
+        s.unnormalize(&mut x);
+        assert!((x[0] - 3.0).abs() < 1e-5 && x[1] == 2.0);
+    }
+
+    #[test]
+    fn resize_with_pad_keeps_aspect_and_pads_with_minus_one() {
+        let rgb = vec![255u8; 4 * 8 * 3]; // 4 high, 8 wide, white
+        let out = image_to_model(&rgb, 4, 8, 8);
+        // Resized to 4x8 and centred: rows 0,1 and 6,7 are padding.
+        assert_eq!(out[0], -1.0);
+        assert_eq!(out[(2 * 8) * 3], 1.0);
+        assert_eq!(out[(7 * 8 + 7) * 3 + 2], -1.0);
+        let same = image_to_model(&[0, 255, 51], 1, 1, 1);
+        assert_eq!(same, vec![-1.0, 1.0, 51.0 / 255.0 * 2.0 - 1.0]);
+    }
+
+    #[test]
+    fn norm_stats_file_is_read() {
+        let dir = std::env::temp_dir().join(format!("pi0-ns-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("norm_stats.json");
+        std::fs::write(&p, r#"{"norm_stats": {"state": {"mean": [1], "std": [2], "q01": [0], "q99": [3]},
+            "actions": {"mean": [0, 1], "std": [1, 1]}}}"#).unwrap();
+        let ns = NormStats::from_file(&p).unwrap();
+        assert_eq!(ns.state.mean, vec![1.0]);
+        assert_eq!(ns.actions.std, vec![1.0, 1.0]);
+    }
+}

@@ -1,0 +1,297 @@
+//! PaliGemma prompt tokenizer: a minimal reader for SentencePiece `.model` files (BPE with
+//! byte fallback, which is what Gemma/PaliGemma ship) that works offline, plus openpi's prompt
+//! cleaning and 48-token padding.
+//!
+//! Only the fields pi0 needs are decoded from the protobuf: the pieces (text, score, type),
+//! the trainer's model type / byte fallback / special ids, and the normalizer's
+//! `add_dummy_prefix`. Unigram models are refused rather than tokenized wrongly.
+
+use anyhow::{anyhow, bail, ensure, Result};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// File names looked for in a checkpoint directory, in order.
+pub const TOKENIZER_FILES: &[&str] = &["tokenizer.model", "paligemma_tokenizer.model"];
+
+const NORMAL: i32 = 1;
+const UNKNOWN: i32 = 2;
+const CONTROL: i32 = 3;
+const BYTE: i32 = 6;
+
+#[derive(Debug, Clone)]
+pub struct Tokenizer {
+    ids: HashMap<String, (u32, f32)>,
+    byte_ids: [Option<u32>; 256],
+    unk_id: u32,
+    bos_id: u32,
+    add_dummy_prefix: bool,
+}
+
+/// openpi's cleaning: strip, `_` → space, newline → space.
+pub fn clean_prompt(prompt: &str) -> String {
+    prompt.trim().replace('_', " ").replace('\n', " ")
+}
+
+struct Reader<'a> {
+    buf: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Reader<'a> {
+    fn varint(&mut self) -> Result<u64> {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let b = *self.buf.get(self.pos).ok_or_else(|| anyhow!("truncated varint"))?;
+            self.pos += 1;
+            v |= ((b & 0x7f) as u64) << shift;
+            if b & 0x80 == 0 {
+                return Ok(v);
+            }
+        }
+        bail!("varint too long")
+    }
+
+    /// Next `(field, wire_type, payload)`; payload is the bytes of a length-delimited field,
+    /// or the little-endian value bytes otherwise.
+    fn field(&mut self) -> Result<Option<(u64, u64, &'a [u8], u64)>> {
+        if self.pos >= self.buf.len() {
+            return Ok(None);
+        }
+        let key = self.varint()?;
+        let (field, wire) = (key >> 3, key & 7);
+        let start = self.pos;
+        let (bytes, val) = match wire {
+            0 => {
+                let v = self.varint()?;
+                (&self.buf[start..self.pos], v)
+            }
+            1 => (self.take(8)?, 0),
+            2 => {
+                let n = self.varint()? as usize;
+                (self.take(n)?, 0)
+            }
+            5 => (self.take(4)?, 0),
+            _ => bail!("unsupported protobuf wire type {wire}"),
+        };
+        Ok(Some((field, wire, bytes, val)))
+    }
+
+    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+        let s = self.buf.get(self.pos..self.pos + n).ok_or_else(|| anyhow!("truncated field"))?;
+        self.pos += n;
+        Ok(s)
+    }
+}
+
+impl Tokenizer {
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| anyhow!("reading tokenizer {}: {e}", path.display()))?;
+        Self::from_bytes(&bytes).map_err(|e| anyhow!("tokenizer {}: {e}", path.display()))
+    }
+
+    /// The first tokenizer file found in a checkpoint directory, if any.
+    pub fn find_in(dir: &Path) -> Result<Option<Self>> {
+        for name in TOKENIZER_FILES {
+            let p = dir.join(name);
+            if p.exists() {
+                return Self::from_file(&p).map(Some);
+            }
+        }
+        Ok(None)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let mut pieces = Vec::new();
+        let (mut model_type, mut unk_id, mut bos_id, mut add_dummy_prefix) = (1u64, 0u64, 1u64, true);
+        let mut r = Reader { buf: bytes, pos: 0 };
+        while let Some((field, _, payload, _)) = r.field()? {
+            let mut sub = Reader { buf: payload, pos: 0 };
+            match field {
+                1 => {
+                    let (mut text, mut score, mut kind) = (String::new(), 0f32, NORMAL);
+                    while let Some((f, _, b, v)) = sub.field()? {
+                        match f {
+                            1 => text = String::from_utf8(b.to_vec())?,
+                            2 => score = f32::from_le_bytes(b.try_into()?),
+                            3 => kind = v as i32,
+                            _ => {}
+                        }
+                    }
+                    pieces.push((text, score, kind));
+                }
+                2 => {
+                    while let Some((f, _, _, v)) = sub.field()? {
+                        match f {
+                            3 => model_type = v,
+                            40 => unk_id = v,
+                            41 => bos_id = v,
+                            _ => {}
+                        }
+                    }
+                }
+                3 => {
+                    while let Some((f, _, _, v)) = sub.field()? {
+                        if f == 3 {
+                            add_dummy_prefix = v != 0;
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+        ensure!(!pieces.is_empty(), "no pieces (not a SentencePiece model?)");
+        ensure!(model_type == 2, "only SentencePiece BPE models are supported (model_type {model_type})");
+        let mut ids = HashMap::new();
+        let mut byte_ids = [None; 256];
+        for (i, (text, score, kind)) in pieces.into_iter().enumerate() {
+            let id = i as u32;
+            if kind == BYTE {
+                if let Some(hex) = text.strip_prefix("<0x").and_then(|t| t.strip_suffix('>')) {
+                    byte_ids[u8::from_str_radix(hex, 16)? as usize] = Some(id);
+                }
+            } else if kind != CONTROL && kind != UNKNOWN {
+                ids.insert(text, (id, score));
+            }
+        }
+        Ok(Self { ids, byte_ids, unk_id: unk_id as u32, bos_id: bos_id as u32, add_dummy_prefix })
+    }
+
+    pub fn bos_id(&self) -> u32 {
+        self.bos_id
+    }
+
+    /// SentencePiece BPE: start from characters, repeatedly merge the adjacent pair whose
+    /// concatenation is a piece with the highest score (leftmost on ties); leftover
+    /// out-of-vocabulary characters become byte pieces.
+    pub fn encode(&self, text: &str) -> Vec<u32> {
+        let mut norm = text.replace(' ', "\u{2581}");
+        if self.add_dummy_prefix && !norm.is_empty() {
+            norm.insert(0, '\u{2581}');
+        }
+        let mut syms: Vec<String> = norm.chars().map(|c| c.to_string()).collect();
+        loop {
+            let mut best: Option<(usize, f32)> = None;
+            for i in 0..syms.len().saturating_sub(1) {
+                let cat = format!("{}{}", syms[i], syms[i + 1]);
+                if let Some(&(_, score)) = self.ids.get(&cat) {
+                    if best.is_none_or(|(_, s)| score > s) {
+                        best = Some((i, score));
+                    }
+                }
+            }
+            let Some((i, _)) = best else { break };
+            let right = syms.remove(i + 1);
+            syms[i].push_str(&right);
+        }
+        let mut out = Vec::with_capacity(syms.len());
+        for s in syms {
+            match self.ids.get(&s) {
+                Some(&(id, _)) => out.push(id),
+                None => {
+                    for b in s.bytes() {
+                        out.push(self.byte_ids[b as usize].unwrap_or(self.unk_id));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// openpi PaligemmaTokenizer: `encode(clean(prompt), bos) + encode("\n")`, right-padded
+    /// with 0 (or truncated) to `max_len`; returns ids and the real-token mask.
+    pub fn tokenize_prompt(&self, prompt: &str, max_len: usize) -> (Vec<u32>, Vec<bool>) {
+        let mut ids = vec![self.bos_id];
+        ids.extend(self.encode(&clean_prompt(prompt)));
+        ids.extend(self.encode("\n"));
+        ids.truncate(max_len);
+        let n = ids.len();
+        ids.resize(max_len, 0);
+        let mask = (0..max_len).map(|i| i < n).collect();
+        (ids, mask)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    fn varint(mut v: u64, out: &mut Vec<u8>) {
+        loop {
+            let b = (v & 0x7f) as u8;
+            v >>= 7;
+            if v == 0 {
+                out.push(b);
+                return;
+            }
+            out.push(b | 0x80);
+        }
+    }
+
+    fn field_bytes(field: u64, payload: &[u8], out: &mut Vec<u8>) {
+        varint(field << 3 | 2, out);
+        varint(payload.len() as u64, out);
+        out.extend_from_slice(payload);
+    }
+
+    fn field_varint(field: u64, v: u64, out: &mut Vec<u8>) {
+        varint(field << 3, out);
+        varint(v, out);
+    }
+
+    /// A small Gemma-like SentencePiece BPE model: `<pad>`=0, `<eos>`=1, `<bos>`=2, `<unk>`=3,
+    /// then byte pieces, then normal pieces with scores.
+    pub(crate) fn tiny_model_bytes() -> Vec<u8> {
+        let mut pieces: Vec<(String, f32, i32)> = vec![
+            ("<pad>".into(), 0.0, CONTROL),
+            ("<eos>".into(), 0.0, CONTROL),
+            ("<bos>".into(), 0.0, CONTROL),
+            ("<unk>".into(), 0.0, UNKNOWN),
+        ];
+        for b in 0..=255u32 {
+            pieces.push((format!("<0x{b:02X}>"), 0.0, BYTE));
+        }
+        for (i, p) in ["\n", "▁", "p", "i", "c", "k", "u", "t", "h", "e", "b", "o", "w", "l", "pi", "ck", "pick", "▁u", "▁up", "th", "▁th", "▁the", "ow", "bow", "bowl", "▁bowl"].iter().enumerate() {
+            pieces.push((p.to_string(), -(i as f32), NORMAL));
+        }
+        let mut out = Vec::new();
+        for (text, score, kind) in pieces {
+            let mut p = Vec::new();
+            field_bytes(1, text.as_bytes(), &mut p);
+            varint(2 << 3 | 5, &mut p);
+            p.extend_from_slice(&score.to_le_bytes());
+            field_varint(3, kind as u64, &mut p);
+            field_bytes(1, &p, &mut out);
+        }
+        let mut trainer = Vec::new();
+        field_varint(3, 2, &mut trainer); // BPE
+        field_varint(40, 3, &mut trainer);
+        field_varint(41, 2, &mut trainer);
+        field_bytes(2, &trainer, &mut out);
+        let mut norm = Vec::new();
+        field_varint(3, 0, &mut norm); // add_dummy_prefix = false, as in Gemma
+        field_bytes(3, &norm, &mut out);
+        out
+    }
+
+    #[test]
+    fn prompt_is_cleaned_bos_prefixed_newline_terminated_and_padded() {
+        let tok = Tokenizer::from_bytes(&tiny_model_bytes()).unwrap();
+        let id = |s: &str| tok.ids[s].0;
+        assert_eq!(tok.encode("pick up the bowl"), vec![id("pick"), id("▁up"), id("▁the"), id("▁bowl")]);
+        let (ids, mask) = tok.tokenize_prompt("  pick_up\nthe bowl ", 8);
+        assert_eq!(&ids[..6], &[2, id("pick"), id("▁up"), id("▁the"), id("▁bowl"), id("\n")]);
+        assert_eq!(&ids[6..], &[0, 0]);
+        assert_eq!(mask, vec![true, true, true, true, true, true, false, false]);
+        // Out-of-vocabulary characters fall back to their UTF-8 bytes.
+        assert_eq!(tok.encode("é"), vec![4 + 0xC3, 4 + 0xA9]);
+    }
+
+    #[test]
+    fn unigram_models_are_refused() {
+        let mut bytes = tiny_model_bytes();
+        let mut trainer = Vec::new();
+        field_varint(3, 1, &mut trainer);
+        field_bytes(2, &trainer, &mut bytes); // a later field overrides: protobuf semantics
+        assert!(Tokenizer::from_bytes(&bytes).unwrap_err().to_string().contains("BPE"));
+    }
+}
