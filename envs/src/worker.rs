@@ -1,0 +1,112 @@
+//! The env worker: a process that embeds CPython, owns one LIBERO env on its main thread and
+//! answers [`ToWorker`] requests read from stdin with [`FromWorker`] frames on its stdout.
+//!
+//! Python (and MuJoCo's C code) may print to fd 1 at any time, so at start the protocol
+//! stream is moved to a private duplicate of fd 1 and fd 1 is pointed at stderr.
+
+use std::fs::File;
+use std::io::{self, BufReader, BufWriter, Write};
+use std::os::fd::FromRawFd;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use pyo3::prelude::*;
+
+use crate::framing::{read_frame, write_frame};
+use crate::libero::{load_bridge, LiberoEnv};
+use crate::messages::{
+    EpisodeStarted, FromWorker, Hello, ResetRequest, StepRequest, Stepped, ToWorker, WORKER_PROTOCOL_VERSION,
+};
+use crate::pyenv::PythonEnv;
+
+/// Runs the worker until `Shutdown` or the end of stdin. Call on the process's main thread.
+pub fn run(python: &PythonEnv) -> Result<()> {
+    let mut out = BufWriter::new(take_protocol_stdout()?);
+    // Read once at interpreter start, so they must be set before pyo3 initialises Python.
+    // SAFETY: no other thread exists yet in this process.
+    unsafe {
+        if std::env::var_os("MUJOCO_GL").is_none() {
+            std::env::set_var("MUJOCO_GL", "egl");
+        }
+        std::env::set_var("PYTHONUNBUFFERED", "1");
+    }
+    let mut input = BufReader::new(io::stdin().lock());
+    Python::attach(|py| -> Result<()> {
+        let bridge = load_bridge(py, python)?;
+        let packages = bridge.getattr("package_versions")?.call0()?.extract()?;
+        write_frame(
+            &mut out,
+            &FromWorker::Hello(Hello { protocol_version: WORKER_PROTOCOL_VERSION, pid: std::process::id(), packages }),
+        )?;
+        let mut env: Option<LiberoEnv> = None;
+        loop {
+            let Some(msg) = read_frame::<_, ToWorker>(&mut input)? else { return Ok(()) };
+            let reply = match msg {
+                ToWorker::Shutdown => return Ok(()),
+                ToWorker::Reset(req) => reset(&bridge, &mut env, &req).map(FromWorker::EpisodeStarted),
+                ToWorker::Step(req) => step(&env, &req).map(FromWorker::Stepped),
+            };
+            let reply = reply.unwrap_or_else(|e| {
+                // The env may be half-broken after an exception: rebuild it on the next reset.
+                if let Some(old) = env.take() {
+                    old.close();
+                }
+                FromWorker::Failed { message: format!("{e:#}") }
+            });
+            write_frame(&mut out, &reply)?;
+        }
+    })
+}
+
+fn reset<'py>(
+    bridge: &Bound<'py, pyo3::types::PyModule>,
+    env: &mut Option<LiberoEnv<'py>>,
+    req: &ResetRequest,
+) -> Result<EpisodeStarted> {
+    let mut env_build_s = None;
+    if env.as_ref().map(|e| &e.spec) != Some(&req.env) {
+        if let Some(old) = env.take() {
+            old.close();
+        }
+        let t = Instant::now();
+        *env = Some(LiberoEnv::new(bridge, &req.env)?);
+        env_build_s = Some(t.elapsed().as_secs_f64());
+    }
+    let e = env.as_ref().expect("env was just built");
+    e.reset(req.init_state_index, req.seed, req.reset_sim_data)?;
+    for _ in 0..req.wait_steps {
+        // openpi ignores `done` while objects settle; so do we.
+        e.step(&req.wait_action)?;
+    }
+    Ok(EpisodeStarted { task: e.task.clone(), env_build_s, obs: e.observe()? })
+}
+
+fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
+    let Some(e) = env else { bail!("step before any successful reset") };
+    let mut steps_run = 0;
+    let mut done = false;
+    for action in &req.actions {
+        done = e.step(action)?;
+        steps_run += 1;
+        if done {
+            break;
+        }
+    }
+    Ok(Stepped { steps_run, done, obs: e.observe()? })
+}
+
+/// Duplicates fd 1 for the protocol and points fd 1 at stderr.
+fn take_protocol_stdout() -> Result<impl Write> {
+    io::stdout().flush()?;
+    // SAFETY: plain fd syscalls on fds this process owns; the duplicate is owned by the File.
+    unsafe {
+        let fd = libc::dup(1);
+        if fd < 0 {
+            return Err(io::Error::last_os_error()).context("dup(stdout)");
+        }
+        if libc::dup2(2, 1) < 0 {
+            return Err(io::Error::last_os_error()).context("dup2(stderr, stdout)");
+        }
+        Ok(File::from_raw_fd(fd))
+    }
+}

@@ -1,0 +1,323 @@
+//! Command-line flags (clap; the doc comments are the help) and their lowering to a
+//! validated [`RunSpec`]. Validation only: nothing here starts a worker or writes a file.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use geopredict_envs::pyenv::Stack;
+
+use crate::protocol::{resolve_suites, Protocol, Suite};
+
+#[derive(Debug, Parser)]
+#[command(name = "geopredict-eval", version, about = "Simulation-in-the-loop evaluation of GeoPredict / pi0 policies on LIBERO")]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    #[command(flatten)]
+    pub run: RunArgs,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Rebuild summary.csv/json/md of a run folder from its episodes.jsonl (no simulator).
+    Summarize { dir: PathBuf },
+    /// Install the pinned Python environment now (otherwise it happens on first use).
+    Setup {
+        #[arg(long, default_value = "reference")]
+        stack: Stack,
+    },
+    /// Env-steps/s of geopredict-eval (zero policy) beside a plain Python loop, 1 and 2 processes.
+    Bench(BenchArgs),
+    /// Policy tools.
+    #[command(subcommand)]
+    Policy(PolicyCommand),
+    /// Internal: an env worker process (spawned by the orchestrator).
+    #[command(hide = true)]
+    Worker {
+        #[arg(long)]
+        stack: Stack,
+        #[arg(long)]
+        venv: PathBuf,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PolicyCommand {
+    /// Check the Rust pi0 against a golden directory (pi0_tiny format): max abs error per output.
+    Golden { dir: PathBuf },
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Suite: libero-spatial, libero-object, libero-goal, libero-long, or libero (all four).
+    #[arg(long)]
+    pub suite: Option<String>,
+    /// Task indices: `all`, a list `0,3,7`, a range `0-4`, or a mix `0-2,7`.
+    #[arg(long, default_value = "all")]
+    pub tasks: String,
+    /// Trials per task = init states 0..N-1 in order (default: the protocol's, 50 for openpi).
+    #[arg(long)]
+    pub trials: Option<usize>,
+    /// Env worker processes (each ~2 GB RAM and ~1.3 cores while rendering).
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Policy: `zero` (holds still, gripper open) or `pi0` (needs --checkpoint).
+    #[arg(long, default_value = "zero")]
+    pub policy: String,
+    /// Checkpoint directory for `--policy pi0` (config.json, *.safetensors, norm_stats.json).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Protocol: openpi, lerobot, libero-official, or a path to a protocol .toml.
+    #[arg(long, default_value = "openpi")]
+    pub protocol: String,
+    /// Override the protocol's policy steps per episode (smoke runs; changes the protocol hash).
+    #[arg(long)]
+    pub max_steps: Option<usize>,
+    /// Override the protocol's seed (changes the protocol hash).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Reflections and MSAA off: ~3x faster rendering, slightly different pixels (changes the hash).
+    #[arg(long)]
+    pub fast_render: bool,
+    /// Init states from a .npy file [N, state_dim] instead of the benchmark's own.
+    #[arg(long)]
+    pub init_states: Option<PathBuf>,
+    /// Python stack: reference (mujoco 2.3.7, the published numbers' stack) or current.
+    #[arg(long, default_value = "reference")]
+    pub stack: Stack,
+    /// Output folder (default: results/<suite>_<policy>_<protocol>_<UTC time>). An existing
+    /// folder of the same protocol and policy is resumed.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    #[arg(long, default_value = "libero-object")]
+    pub suite: String,
+    #[arg(long, default_value_t = 0)]
+    pub task: usize,
+    /// Episodes per measurement (init states 0..N-1); split across processes.
+    #[arg(long, default_value_t = 2)]
+    pub episodes: usize,
+    /// Policy steps per episode (after the 10 wait steps).
+    #[arg(long, default_value_t = 40)]
+    pub steps: usize,
+    /// Rounds; each round runs every configuration once, interleaved.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
+    #[arg(long, default_value = "reference")]
+    pub stack: Stack,
+    /// Where to write bench.json (default: results/bench_<UTC time>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// A validated evaluation request.
+#[derive(Debug, Clone)]
+pub struct RunSpec {
+    pub suite_arg: String,
+    pub suites: Vec<Suite>,
+    pub tasks: Option<Vec<usize>>,
+    pub trials: usize,
+    pub workers: usize,
+    pub policy: String,
+    pub checkpoint: Option<PathBuf>,
+    /// With CLI overrides applied, so its hash covers them.
+    pub protocol: Protocol,
+    pub init_states: Option<PathBuf>,
+    pub stack: Stack,
+    pub out: PathBuf,
+}
+
+pub const POLICIES: [&str; 2] = ["zero", "pi0"];
+
+impl RunArgs {
+    pub fn lower(&self) -> Result<RunSpec> {
+        let suite_arg = self.suite.clone().context("--suite is required (libero-spatial, libero-object, libero-goal, libero-long, libero)")?;
+        let suites = resolve_suites(&suite_arg)?;
+        let mut protocol = Protocol::load(&self.protocol)?;
+        if let Some(n) = self.max_steps {
+            if n == 0 {
+                bail!("--max-steps must be at least 1");
+            }
+            protocol.max_steps.values_mut().for_each(|v| *v = n);
+        }
+        if let Some(seed) = self.seed {
+            protocol.seed = seed;
+        }
+        if self.fast_render {
+            protocol.fast_render = true;
+        }
+        let num_tasks = suites.iter().map(|s| s.tasks).min().unwrap_or(0);
+        let tasks = parse_tasks(&self.tasks, num_tasks)?;
+        let available = match &self.init_states {
+            Some(path) => npy_rows(path)?,
+            None => suites.iter().map(|s| s.init_states).min().unwrap_or(0),
+        };
+        let trials = self.trials.unwrap_or(protocol.default_trials.min(available));
+        if trials == 0 {
+            bail!("--trials must be at least 1");
+        }
+        if trials > available {
+            bail!("--trials {trials} exceeds the {available} init states available; use --trials {available} or fewer");
+        }
+        if self.workers == 0 {
+            bail!("--workers must be at least 1");
+        }
+        if !POLICIES.contains(&self.policy.as_str()) {
+            bail!("unknown policy {:?}; valid: {}", self.policy, POLICIES.join(", "));
+        }
+        if self.policy == "pi0" && self.checkpoint.is_none() {
+            bail!("--policy pi0 needs --checkpoint DIR (config.json + safetensors)");
+        }
+        let out = self.out.clone().unwrap_or_else(|| {
+            let stamp = crate::stamp::utc_iso(crate::stamp::unix_now()).replace(':', "");
+            geopredict_envs::pyenv::project_root()
+                .join("results")
+                .join(format!("{suite_arg}_{}_{}_{stamp}", self.policy, protocol.name))
+        });
+        Ok(RunSpec {
+            suite_arg,
+            suites,
+            tasks,
+            trials,
+            workers: self.workers,
+            policy: self.policy.clone(),
+            checkpoint: self.checkpoint.clone(),
+            protocol,
+            init_states: self.init_states.clone(),
+            stack: self.stack,
+            out,
+        })
+    }
+}
+
+/// `all` → None; otherwise a sorted, de-duplicated list checked against `num_tasks`.
+pub fn parse_tasks(arg: &str, num_tasks: usize) -> Result<Option<Vec<usize>>> {
+    if arg == "all" {
+        return Ok(None);
+    }
+    let mut out = Vec::new();
+    for part in arg.split(',').map(str::trim) {
+        let bad = || format!("bad --tasks {arg:?}: use `all`, `0,3,7` or `0-4`");
+        let (lo, hi) = match part.split_once('-') {
+            Some((a, b)) => (a.trim().parse::<usize>().with_context(bad)?, b.trim().parse::<usize>().with_context(bad)?),
+            None => {
+                let v = part.parse::<usize>().with_context(bad)?;
+                (v, v)
+            }
+        };
+        if lo > hi {
+            bail!("bad --tasks range {part:?}: start is after end");
+        }
+        for t in lo..=hi {
+            if t >= num_tasks {
+                bail!("task index {t} is out of range: the suite has tasks 0..{}", num_tasks - 1);
+            }
+            if !out.contains(&t) {
+                out.push(t);
+            }
+        }
+    }
+    Ok(Some(out))
+}
+
+/// Rows of a 2-D float64 .npy file, from its header (the data is read by the worker).
+pub fn npy_rows(path: &PathBuf) -> Result<usize> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read --init-states {}", path.display()))?;
+    let bad = || format!("--init-states {} is not a 2-D .npy array; save one with numpy.save", path.display());
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        bail!(bad());
+    }
+    let (hlen, start) = if bytes[6] == 1 {
+        (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10)
+    } else {
+        (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+    };
+    let header = std::str::from_utf8(bytes.get(start..start + hlen).with_context(bad)?).with_context(bad)?;
+    let shape = header.split("'shape':").nth(1).and_then(|s| s.split(')').next()).with_context(bad)?;
+    let dims: Vec<usize> = shape
+        .trim_start_matches([' ', '('])
+        .split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| s.trim().parse())
+        .collect::<Result<_, _>>()
+        .ok()
+        .with_context(bad)?;
+    if dims.len() != 2 {
+        bail!(bad());
+    }
+    Ok(dims[0])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(extra: &[&str]) -> Result<RunSpec> {
+        let mut v = vec!["geopredict-eval"];
+        v.extend_from_slice(extra);
+        Cli::try_parse_from(v)?.run.lower()
+    }
+
+    #[test]
+    fn tasks_parse_lists_and_ranges() {
+        assert_eq!(parse_tasks("all", 10).unwrap(), None);
+        assert_eq!(parse_tasks("0,3,7", 10).unwrap(), Some(vec![0, 3, 7]));
+        assert_eq!(parse_tasks("0-2,7,1", 10).unwrap(), Some(vec![0, 1, 2, 7]));
+        assert!(parse_tasks("3-1", 10).is_err());
+        assert!(parse_tasks("x", 10).unwrap_err().to_string().contains("bad --tasks"));
+    }
+
+    #[test]
+    fn out_of_range_task_and_trials_are_refused_with_the_valid_range() {
+        let err = args(&["--suite", "libero-object", "--tasks", "10"]).unwrap_err().to_string();
+        assert!(err.contains("task index 10 is out of range: the suite has tasks 0..9"), "{err}");
+        let err = args(&["--suite", "libero-object", "--trials", "51"]).unwrap_err().to_string();
+        assert!(err.contains("exceeds the 50 init states"), "{err}");
+    }
+
+    #[test]
+    fn unknown_suite_protocol_policy_are_refused() {
+        assert!(args(&["--suite", "libero-100"]).unwrap_err().to_string().contains("valid: libero-spatial"));
+        assert!(args(&["--suite", "libero-goal", "--protocol", "x"]).unwrap_err().to_string().contains("valid: openpi"));
+        assert!(args(&["--suite", "libero-goal", "--policy", "random"]).unwrap_err().to_string().contains("valid: zero, pi0"));
+        assert!(args(&["--suite", "libero-goal", "--policy", "pi0"]).unwrap_err().to_string().contains("--checkpoint"));
+    }
+
+    #[test]
+    fn overrides_change_the_protocol_hash() {
+        let base = args(&["--suite", "libero-goal"]).unwrap();
+        assert_eq!(base.trials, 50);
+        let short = args(&["--suite", "libero-goal", "--max-steps", "20"]).unwrap();
+        assert_eq!(short.protocol.max_steps("libero_goal").unwrap(), 20);
+        assert_ne!(base.protocol.hash(), short.protocol.hash());
+        let seeded = args(&["--suite", "libero-goal", "--seed", "8"]).unwrap();
+        assert_ne!(base.protocol.hash(), seeded.protocol.hash());
+        let official = args(&["--suite", "libero-goal", "--protocol", "libero-official"]).unwrap();
+        assert_eq!(official.trials, 20);
+    }
+
+    #[test]
+    fn npy_header_gives_the_row_count() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.npy");
+        let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (3, 47), }";
+        let mut h = header.to_string();
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(' ');
+        }
+        h.push('\n');
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(h.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(h.as_bytes());
+        bytes.extend_from_slice(&vec![0u8; 3 * 47 * 8]);
+        std::fs::write(&path, bytes).unwrap();
+        assert_eq!(npy_rows(&path).unwrap(), 3);
+        std::fs::write(&path, b"not numpy").unwrap();
+        assert!(npy_rows(&path).unwrap_err().to_string().contains("not a 2-D .npy"));
+    }
+}

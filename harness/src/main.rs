@@ -1,0 +1,67 @@
+//! `geopredict-eval`: evaluate a policy on LIBERO (the default command) or one of the
+//! subcommands. Exit codes: 0 done, 1 error (one line on stderr), 2 bad usage (clap),
+//! 130 interrupted (finished episodes are kept; rerun the same command to resume).
+
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::Result;
+use clap::Parser;
+use geopredict_harness::cli::{Cli, Command, PolicyCommand};
+use geopredict_harness::{bench, run};
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match dispatch(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " | "));
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        None => evaluate(cli),
+        Some(Command::Summarize { dir }) => {
+            let s = run::write_summary(&dir)?;
+            print!("{}", s.markdown());
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Setup { stack }) => {
+            let env = geopredict_envs::pyenv::ensure(stack)?;
+            println!("{} stack ready in {}", stack, env.venv.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Bench(args)) => {
+            bench::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Policy(PolicyCommand::Golden { dir })) => {
+            let report = geopredict_policy::golden::run(&dir)?;
+            print!("{report}");
+            Ok(if report.all_within() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+        Some(Command::Worker { stack, venv }) => {
+            geopredict_envs::worker::run(&geopredict_envs::pyenv::PythonEnv { stack, venv })?;
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+fn evaluate(cli: Cli) -> Result<ExitCode> {
+    let spec = cli.run.lower()?;
+    let interrupted = Arc::new(AtomicBool::new(false));
+    let flag = interrupted.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))?;
+    let eval = run::evaluate(&spec, interrupted, true)?;
+    print!("{}", eval.summary.markdown());
+    println!("\nresults: {}", spec.out.display());
+    if eval.interrupted {
+        eprintln!("interrupted: finished episodes are in {}; rerun the same command with --out to resume", spec.out.display());
+        return Ok(ExitCode::from(130));
+    }
+    Ok(ExitCode::SUCCESS)
+}

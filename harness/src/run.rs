@@ -1,0 +1,84 @@
+//! One evaluation from a validated [`RunSpec`]: policy, Python env, run folder, episodes,
+//! tables.
+
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use geopredict_envs::pyenv;
+use geopredict_policy::{Pi0Policy, Policy, ZeroPolicy};
+
+use crate::cli::RunSpec;
+use crate::orchestrator::{plan_episodes, Orchestrator};
+use crate::records::{read_records, RunDir, RunInfo};
+use crate::summary::{summarize, Summary};
+
+/// Chunk length the zero policy returns (pi0's action horizon).
+const ZERO_POLICY_HORIZON: usize = 50;
+
+pub struct Evaluation {
+    pub summary: Summary,
+    pub interrupted: bool,
+    pub new_episodes: usize,
+}
+
+pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
+    match spec.policy.as_str() {
+        "zero" => Ok(Box::new(ZeroPolicy::new(ZERO_POLICY_HORIZON))),
+        "pi0" => {
+            let dir = spec.checkpoint.as_ref().context("--policy pi0 needs --checkpoint DIR")?;
+            let policy = Pi0Policy::load(dir).with_context(|| format!("loading the pi0 checkpoint {}", dir.display()))?;
+            Ok(Box::new(policy))
+        }
+        other => anyhow::bail!("unknown policy {other}"),
+    }
+}
+
+pub fn run_info(spec: &RunSpec, policy_name: &str) -> RunInfo {
+    RunInfo {
+        harness_version: env!("CARGO_PKG_VERSION").to_string(),
+        git_revision: crate::stamp::git_revision(),
+        protocol: spec.protocol.name.clone(),
+        protocol_hash: spec.protocol.hash(),
+        protocol_settings: serde_json::to_value(&spec.protocol).expect("protocol serialises"),
+        policy: policy_name.to_string(),
+        python_stack: spec.stack.name().to_string(),
+        packages: Default::default(),
+        created: crate::stamp::utc_iso(crate::stamp::unix_now()),
+        command: std::env::args().collect(),
+    }
+}
+
+pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
+    let plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.trials, spec.init_states.as_ref())?;
+    let mut policy = make_policy(spec)?;
+    let info = run_info(spec, policy.name());
+    // Refuse a folder of another protocol before installing or spawning anything.
+    let mut run_dir = RunDir::open(&spec.out, &info)?;
+    let python = pyenv::ensure(spec.stack).context("preparing the Python environment")?;
+    let mut orch = Orchestrator {
+        protocol: &spec.protocol,
+        protocol_hash: info.protocol_hash.clone(),
+        policy: policy.as_mut(),
+        python: &python,
+        workers: spec.workers,
+        interrupted,
+        show_progress,
+    };
+    let outcome = orch.run(plan, &mut run_dir)?;
+    if !outcome.packages.is_empty() {
+        run_dir.set_packages(&outcome.packages)?;
+    }
+    let summary = write_summary(&run_dir.dir)?;
+    Ok(Evaluation { summary, interrupted: outcome.interrupted, new_episodes: outcome.new_records.len() })
+}
+
+/// Rebuilds the tables of a run folder from its records.
+pub fn write_summary(dir: &std::path::Path) -> Result<Summary> {
+    let info = crate::records::read_run_info(dir)?
+        .with_context(|| format!("{} has no run.json: not a geopredict-eval run folder", dir.display()))?;
+    let records = read_records(dir)?;
+    let summary = summarize(&info, &records);
+    summary.write(dir)?;
+    Ok(summary)
+}

@@ -1,0 +1,54 @@
+//! Shared helpers of the integration tests: the built binary, the project's venv, run folders.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use geopredict_envs::pyenv::{self, PythonEnv, Stack};
+use serde_json::Value;
+
+/// The `geopredict-eval` binary cargo built for these tests.
+pub fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_geopredict-eval"))
+}
+
+/// The reference stack's venv, installed on first use like the binary does.
+pub fn python() -> PythonEnv {
+    pyenv::ensure(Stack::Reference).expect("installing the reference Python stack")
+}
+
+/// Runs `geopredict-eval ARGS` and returns its output (no progress bar: stderr is not a tty).
+pub fn eval(args: &[&str]) -> Output {
+    Command::new(bin()).args(args).output().expect("running geopredict-eval")
+}
+
+/// Runs it and panics with its stderr unless it exits 0.
+pub fn eval_ok(args: &[&str]) -> Output {
+    let out = eval(args);
+    assert!(out.status.success(), "geopredict-eval {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+/// The JSON records of a run folder's episodes.jsonl, in file order.
+pub fn records(dir: &Path) -> Vec<Value> {
+    let text = std::fs::read_to_string(dir.join("episodes.jsonl")).expect("episodes.jsonl");
+    text.lines().map(|l| serde_json::from_str(l).expect("a JSON record per line")).collect()
+}
+
+/// A record without the fields that measure time, for comparing two runs of one episode.
+pub fn without_timing(rec: &Value) -> Value {
+    let mut r = rec.clone();
+    for key in ["wall_s", "env_build_s", "started_at"] {
+        r.as_object_mut().unwrap().remove(key).unwrap_or_else(|| panic!("record has no {key}"));
+    }
+    r
+}
+
+/// Runs a script of `envs/python/tools` with the venv's Python.
+pub fn python_tool(script: &str, args: &[&str]) -> Output {
+    let env = python();
+    let path = pyenv::project_root().join("envs/python/tools").join(script);
+    let out = Command::new(env.python()).arg(path).args(args).env("MUJOCO_GL", "egl").output().expect("running python");
+    assert!(out.status.success(), "{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
