@@ -44,12 +44,14 @@ pub fn canonical_name(raw: &str) -> Option<String> {
     (name != EXPERT_LM_HEAD).then_some(name)
 }
 
-/// The `*.safetensors` files of a checkpoint directory, sorted (sharded checkpoints).
+/// The `*.safetensors` files of a checkpoint directory, sorted (sharded checkpoints); golden
+/// input/output files (`*_io.safetensors`) are not weights and are skipped.
 pub fn safetensors_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| anyhow::anyhow!("reading checkpoint dir {}: {e}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
+        .filter(|p| !p.to_string_lossy().ends_with("_io.safetensors"))
         .collect();
     files.sort();
     anyhow::ensure!(!files.is_empty(), "no *.safetensors file in {}", dir.display());

@@ -178,13 +178,13 @@ impl JointGemma {
 
     /// Runs the joint layers. `prefix`/`suffix`: `[B, Lp, W_lm]` / `[B, Ls, W_ex]` (either may be
     /// absent). `rope` covers the query tokens (prefix then suffix), `bias` is
-    /// `[B, 1, Lq, 1, Lk]` over keys `[cache | prefix | suffix]`.
+    /// `[B, 1, Lq, 1, Lk]` (None: nothing masked) over keys `[cache | prefix | suffix]`.
     pub fn forward(
         &self,
         prefix: Option<&Tensor>,
         suffix: Option<&Tensor>,
         rope: &Rope,
-        bias: &Tensor,
+        bias: Option<&Tensor>,
         cache: Option<&KvCache>,
         keep_kv: bool,
     ) -> Result<JointOutput> {
@@ -219,7 +219,7 @@ impl JointGemma {
                 Some(c) => (Tensor::cat(&[&c.k[l], &k], 1)?, Tensor::cat(&[&c.v[l], &v], 1)?),
                 None => (k, v),
             };
-            let attn = attention(&q, &k, &v, Some(bias))?;
+            let attn = attention(&q, &k, &v, bias)?;
             let mut start = 0;
             for (i, x) in xs.iter_mut().enumerate() {
                 if let Some(xi) = x.as_ref() {
@@ -270,16 +270,16 @@ mod tests {
         let pos = positions(&valid);
         let full_rope = Rope::new(&pos, 8, 10_000.0, &dev).unwrap();
         let full_bias = attn_bias(&valid, &ar, 0..lp + ls, &dev).unwrap();
-        let joint = model.forward(Some(&pre), Some(&suf), &full_rope, &full_bias, None, false).unwrap();
+        let joint = model.forward(Some(&pre), Some(&suf), &full_rope, full_bias.as_ref(), None, false).unwrap();
 
         let pre_valid: Vec<Vec<bool>> = valid.iter().map(|v| v[..lp].to_vec()).collect();
         let pre_rope = Rope::new(&positions(&pre_valid), 8, 10_000.0, &dev).unwrap();
         let pre_bias = attn_bias(&pre_valid, &ar[..lp], 0..lp, &dev).unwrap();
-        let p = model.forward(Some(&pre), None, &pre_rope, &pre_bias, None, true).unwrap();
+        let p = model.forward(Some(&pre), None, &pre_rope, pre_bias.as_ref(), None, true).unwrap();
         let suf_pos: Vec<Vec<i64>> = pos.iter().map(|p| p[lp..].to_vec()).collect();
         let suf_rope = Rope::new(&suf_pos, 8, 10_000.0, &dev).unwrap();
         let suf_bias = attn_bias(&valid, &ar, lp..lp + ls, &dev).unwrap();
-        let s = model.forward(None, Some(&suf), &suf_rope, &suf_bias, p.cache.as_ref(), false).unwrap();
+        let s = model.forward(None, Some(&suf), &suf_rope, suf_bias.as_ref(), p.cache.as_ref(), false).unwrap();
 
         let err = (s.suffix.unwrap() - joint.suffix.unwrap()).unwrap().abs().unwrap().max_all().unwrap();
         assert!(err.to_scalar::<f32>().unwrap() < 1e-5);

@@ -149,6 +149,11 @@ pub fn run(dir: &Path) -> anyhow::Result<GoldenReport> {
     push("v_t_at_t1", max_abs(&model.velocity(&st, &noise, 1.0)?, &io.f32("v_t_at_t1")?)?);
     push("sampled_actions", max_abs(&model.denoise(&st, &noise)?, &io.f32("sampled_actions")?)?);
 
+    // The inference fast path (masked cameras skipped, invalid prefix tokens dropped) must
+    // sample the same actions.
+    let fast = model.prepare_compact(&inputs)?;
+    push("sampled_actions.compact_prefix", max_abs(&model.denoise(&fast, &noise)?, &io.f32("sampled_actions")?)?);
+
     let time: Vec<f32> = io.f32("time")?.to_dtype(DType::F32)?.to_vec1()?;
     let loss = model.compute_loss(&inputs, &noise, &io.f32("actions")?, &time)?;
     push("loss_v_t", max_abs(&loss.v_t, &io.f32("loss_v_t")?)?);

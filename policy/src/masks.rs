@@ -43,12 +43,16 @@ pub fn attn_mask(valid: &[Vec<bool>], ar: &[bool], q: Range<usize>) -> Vec<Vec<V
         .collect()
 }
 
-/// Additive attention bias `[B, 1, Lq, 1, Lk]`: 0 where allowed, openpi's -2.38e38 elsewhere.
-pub fn attn_bias(valid: &[Vec<bool>], ar: &[bool], q: Range<usize>, dev: &Device) -> Result<Tensor> {
+/// Additive attention bias `[B, 1, Lq, 1, Lk]`: 0 where allowed, openpi's -2.38e38 elsewhere;
+/// `None` when everything is allowed (then attention skips the add).
+pub fn attn_bias(valid: &[Vec<bool>], ar: &[bool], q: Range<usize>, dev: &Device) -> Result<Option<Tensor>> {
     let (b, lq, lk) = (valid.len(), q.len(), q.end);
     let mask = attn_mask(valid, ar, q);
+    if mask.iter().flatten().flatten().all(|&m| m) {
+        return Ok(None);
+    }
     let data: Vec<f32> = mask.iter().flatten().flatten().map(|&m| if m { 0.0 } else { BIG_NEG }).collect();
-    Tensor::from_vec(data, (b, 1, lq, 1, lk), dev)
+    Tensor::from_vec(data, (b, 1, lq, 1, lk), dev).map(Some)
 }
 
 #[cfg(test)]

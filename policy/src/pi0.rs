@@ -43,13 +43,34 @@ pub struct Prefix {
     pub ar: Vec<bool>,
 }
 
+impl Prefix {
+    /// Keeps only valid tokens, left-aligned; examples with fewer are padded with invalid copies
+    /// of their first token. Only valid for an all-false (bidirectional) prefix ar mask.
+    pub fn compact(&self) -> Result<Prefix> {
+        assert!(self.ar.iter().all(|&a| !a), "compaction needs a bidirectional prefix");
+        let keep: Vec<Vec<u32>> =
+            self.valid.iter().map(|row| (0..row.len() as u32).filter(|&i| row[i as usize]).collect()).collect();
+        let n = keep.iter().map(|k| k.len()).max().unwrap_or(0).max(1);
+        let mut rows = Vec::with_capacity(keep.len());
+        let mut valid = Vec::with_capacity(keep.len());
+        for (b, k) in keep.iter().enumerate() {
+            let mut idx = k.clone();
+            idx.resize(n, k.first().copied().unwrap_or(0));
+            let idx = Tensor::from_vec(idx, n, self.embs.device())?;
+            rows.push(self.embs.get(b)?.index_select(&idx, 0)?);
+            valid.push((0..n).map(|i| i < k.len()).collect());
+        }
+        Ok(Prefix { img_tokens: self.img_tokens.clone(), embs: Tensor::stack(&rows, 0)?, valid, ar: vec![false; n] })
+    }
+}
+
 /// What the denoising steps reuse: the prefix K/V cache and the suffix masks/RoPE.
 pub struct PrefixState {
     pub prefix_out: Tensor,
     pub cache: KvCache,
     state: Tensor,
     suffix_rope: Rope,
-    suffix_bias: Tensor,
+    suffix_bias: Option<Tensor>,
 }
 
 pub struct LossOutput {
@@ -132,7 +153,22 @@ impl Pi0 {
     }
 
     pub fn embed_prefix(&self, inp: &Pi0Inputs) -> Result<Prefix> {
-        let img_tokens = self.embed_images(&inp.images)?;
+        self.embed_prefix_with(inp, false)
+    }
+
+    /// `skip_masked`: a camera masked in every example of the batch gets zero tokens instead of
+    /// a SigLIP pass; its tokens are never attended, so nothing downstream changes.
+    fn embed_prefix_with(&self, inp: &Pi0Inputs, skip_masked: bool) -> Result<Prefix> {
+        let used: Vec<usize> = (0..inp.images.len())
+            .filter(|&c| !skip_masked || inp.image_masks[c].iter().any(|&m| m))
+            .collect();
+        let imgs: Vec<Tensor> = used.iter().map(|&c| inp.images[c].clone()).collect();
+        let mut done = if imgs.is_empty() { Vec::new() } else { self.embed_images(&imgs)? }.into_iter();
+        let b = inp.token_mask.len();
+        let zeros = Tensor::zeros((b, self.cfg.num_patches(), self.cfg.paligemma_lm.width), candle_core::DType::F32, &self.device)?;
+        let img_tokens: Vec<Tensor> = (0..inp.images.len())
+            .map(|c| if used.contains(&c) { done.next().unwrap() } else { zeros.clone() })
+            .collect();
         let text = self.gemma.lm.embed(&inp.tokens)?;
         let mut parts = img_tokens.clone();
         parts.push(text);
@@ -148,6 +184,15 @@ impl Pi0 {
             .collect();
         let ar = vec![false; embs.dim(1)?];
         Ok(Prefix { img_tokens, embs, valid, ar })
+    }
+
+    /// Inference-only fast path of [`Pi0::prepare`]: skips SigLIP on cameras missing from the
+    /// whole batch and drops invalid prefix tokens (masked cameras, text padding) before the LM.
+    /// Masked keys get exactly zero attention weight and positions are `cumsum(valid) - 1`, so
+    /// the valid tokens' positions and all outputs are unchanged, at a fraction of the cost.
+    pub fn prepare_compact(&self, inp: &Pi0Inputs) -> Result<PrefixState> {
+        let prefix = self.embed_prefix_with(inp, true)?.compact()?;
+        self.prepare_from_prefix(&prefix, &inp.state)
     }
 
     /// Suffix tokens `[B, 1 + H, W_ex]`: state token, then action tokens mixed with the time
@@ -191,7 +236,7 @@ impl Pi0 {
         let lp = prefix.embs.dim(1)?;
         let rope = self.rope(&positions(&prefix.valid))?;
         let bias = attn_bias(&prefix.valid, &prefix.ar, 0..lp, &self.device)?;
-        let out = self.gemma.forward(Some(&prefix.embs), None, &rope, &bias, None, true)?;
+        let out = self.gemma.forward(Some(&prefix.embs), None, &rope, bias.as_ref(), None, true)?;
         Ok((out.prefix.expect("prefix output"), out.cache.expect("kv cache")))
     }
 
@@ -219,7 +264,7 @@ impl Pi0 {
     pub fn velocity(&self, st: &PrefixState, x_t: &Tensor, t: f32) -> Result<Tensor> {
         let b = x_t.dim(0)?;
         let suffix = self.embed_suffix(&st.state, x_t, &vec![t; b])?;
-        let out = self.gemma.forward(None, Some(&suffix), &st.suffix_rope, &st.suffix_bias, Some(&st.cache), false)?;
+        let out = self.gemma.forward(None, Some(&suffix), &st.suffix_rope, st.suffix_bias.as_ref(), Some(&st.cache), false)?;
         self.action_head(&out.suffix.expect("suffix output"))
     }
 
@@ -260,7 +305,7 @@ impl Pi0 {
         let (valid, ar) = self.full_masks(&prefix);
         let rope = self.rope(&positions(&valid))?;
         let bias = attn_bias(&valid, &ar, 0..valid[0].len(), &self.device)?;
-        let out = self.gemma.forward(Some(&prefix.embs), Some(&suffix), &rope, &bias, None, false)?;
+        let out = self.gemma.forward(Some(&prefix.embs), Some(&suffix), &rope, bias.as_ref(), None, false)?;
         let v_t = self.action_head(&out.suffix.expect("suffix output"))?;
         let elementwise = (&v_t - &u_t)?.sqr()?;
         let loss = elementwise.mean(D::Minus1)?;

@@ -128,7 +128,8 @@ impl Policy for Pi0Policy {
             return Ok(Vec::new());
         }
         let inputs = self.inputs(batch)?;
-        let actions = self.model.sample_actions(&inputs, &self.noise(batch)?)?;
+        let st = self.model.prepare_compact(&inputs)?;
+        let actions = self.model.denoise(&st, &self.noise(batch)?)?;
         let actions: Vec<Vec<Vec<f32>>> = actions.to_vec3()?;
         let dim = self.robot_action_dim.min(self.model.cfg.action_dim);
         Ok(actions

@@ -22,6 +22,7 @@ fn pi0_tiny_matches_jax_within_1e4() {
         "suffix_embs_t1",
         "v_t_at_t1",
         "sampled_actions",
+        "sampled_actions.compact_prefix",
         "loss_elementwise",
         "loss",
     ] {
