@@ -110,6 +110,11 @@ class LiberoTaskEnv:
             # mj_resetData clears solver warm-starts left by the previous episode; without it an
             # episode's trajectory depends (at ~1e-5 m) on what this worker ran before.
             self.env.sim.reset()
+            # The Panda gripper integrates its command across steps and env.reset() does not
+            # clear it: start every episode from the fresh-env value.
+            for robot in self.env.env.robots:
+                if hasattr(robot.gripper, "current_action"):
+                    robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         self.obs = self.env.set_init_state(self.init_states[init_state_index])
 
     def step(self, action):

@@ -142,6 +142,7 @@ fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> R
         workers,
         policy: "zero".into(),
         checkpoint: None,
+        tokenizer: None,
         protocol: "openpi".into(),
         max_steps: Some(args.steps),
         seed: None,

@@ -69,6 +69,10 @@ pub struct RunArgs {
     /// Checkpoint directory for `--policy pi0` (config.json, *.safetensors, norm_stats.json).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// SentencePiece tokenizer for `--policy pi0` when the checkpoint folder has none
+    /// (openpi: PaliGemma's `paligemma_tokenizer.model`).
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
     /// Protocol: openpi, lerobot, libero-official, or a path to a protocol .toml.
     #[arg(long, default_value = "openpi")]
     pub protocol: String,
@@ -125,6 +129,7 @@ pub struct RunSpec {
     pub workers: usize,
     pub policy: String,
     pub checkpoint: Option<PathBuf>,
+    pub tokenizer: Option<PathBuf>,
     /// With CLI overrides applied, so its hash covers them.
     pub protocol: Protocol,
     pub init_states: Option<PathBuf>,
@@ -187,6 +192,7 @@ impl RunArgs {
             workers: self.workers,
             policy: self.policy.clone(),
             checkpoint: self.checkpoint.clone(),
+            tokenizer: self.tokenizer.clone(),
             protocol,
             init_states: self.init_states.clone(),
             stack: self.stack,

@@ -41,7 +41,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
         }
         Some(Command::Policy(PolicyCommand::Golden { dir })) => {
             let report = geopredict_policy::golden::run(&dir)?;
-            print!("{report}");
+            println!("{report}");
             Ok(if report.all_within() { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Some(Command::Worker { stack, venv }) => {

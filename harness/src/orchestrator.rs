@@ -119,6 +119,8 @@ pub struct Orchestrator<'a> {
     pub protocol: &'a Protocol,
     pub protocol_hash: String,
     pub policy: &'a mut dyn Policy,
+    /// The policy as records name it (see [`crate::run::policy_id`]).
+    pub policy_id: String,
     pub python: &'a PythonEnv,
     pub workers: usize,
     pub interrupted: Arc<AtomicBool>,
@@ -307,7 +309,7 @@ impl Orchestrator<'_> {
             infra_retries: ep.infra_retries,
             error,
             final_eef_pos: ep.last_eef,
-            policy: self.policy.name().to_string(),
+            policy: self.policy_id.clone(),
             protocol: self.protocol.name.clone(),
             protocol_hash: self.protocol_hash.clone(),
         }

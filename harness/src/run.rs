@@ -4,7 +4,7 @@
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use geopredict_envs::pyenv;
 use geopredict_policy::{Pi0Policy, Policy, ZeroPolicy};
 
@@ -27,10 +27,26 @@ pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
         "zero" => Ok(Box::new(ZeroPolicy::new(ZERO_POLICY_HORIZON))),
         "pi0" => {
             let dir = spec.checkpoint.as_ref().context("--policy pi0 needs --checkpoint DIR")?;
-            let policy = Pi0Policy::load(dir).with_context(|| format!("loading the pi0 checkpoint {}", dir.display()))?;
+            let policy = Pi0Policy::load_with_tokenizer(dir, spec.tokenizer.as_deref())
+                .with_context(|| format!("loading the pi0 checkpoint {}", dir.display()))?;
+            if policy.tokenizer.is_none() {
+                bail!(
+                    "{} has no tokenizer.model or paligemma_tokenizer.model; pass --tokenizer FILE (PaliGemma's SentencePiece model)",
+                    dir.display()
+                );
+            }
             Ok(Box::new(policy))
         }
         other => anyhow::bail!("unknown policy {other}"),
+    }
+}
+
+/// What records and run folders call the policy: its name, plus the checkpoint folder, so
+/// that a folder is never resumed with other weights.
+pub fn policy_id(spec: &RunSpec, name: &str) -> String {
+    match &spec.checkpoint {
+        Some(dir) => format!("{name}:{}", std::fs::canonicalize(dir).unwrap_or_else(|_| dir.clone()).display()),
+        None => name.to_string(),
     }
 }
 
@@ -52,7 +68,7 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> RunInfo {
 pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
     let plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.trials, spec.init_states.as_ref())?;
     let mut policy = make_policy(spec)?;
-    let info = run_info(spec, policy.name());
+    let info = run_info(spec, &policy_id(spec, policy.name()));
     // Refuse a folder of another protocol before installing or spawning anything.
     let mut run_dir = RunDir::open(&spec.out, &info)?;
     let python = pyenv::ensure(spec.stack).context("preparing the Python environment")?;
@@ -60,6 +76,7 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         protocol: &spec.protocol,
         protocol_hash: info.protocol_hash.clone(),
         policy: policy.as_mut(),
+        policy_id: info.policy.clone(),
         python: &python,
         workers: spec.workers,
         interrupted,

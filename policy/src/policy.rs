@@ -35,7 +35,14 @@ pub fn noise_for_seed(seed: u64, horizon: usize, action_dim: usize) -> Vec<f32> 
 }
 
 impl Pi0Policy {
+    /// Loads a checkpoint directory; its tokenizer, if any, from the directory itself.
     pub fn load(dir: &Path) -> Result<Self> {
+        Self::load_with_tokenizer(dir, None)
+    }
+
+    /// As [`Pi0Policy::load`], with the tokenizer from `tokenizer` when given (openpi keeps
+    /// PaliGemma's tokenizer apart from the weights).
+    pub fn load_with_tokenizer(dir: &Path, tokenizer: Option<&Path>) -> Result<Self> {
         let dev = Device::Cpu;
         let cfg = Config::from_file(&dir.join("config.json"))?;
         let weights = Weights::load(&safetensors_files(dir)?, &dev)?;
@@ -43,7 +50,18 @@ impl Pi0Policy {
             .with_context(|| format!("loading pi0 weights from {}", dir.display()))?;
         let ns_path = dir.join("norm_stats.json");
         let norm_stats = if ns_path.exists() { Some(NormStats::from_file(&ns_path)?) } else { None };
-        let tokenizer = Tokenizer::find_in(dir)?;
+        let tokenizer = match tokenizer {
+            Some(path) => Some(Tokenizer::from_file(path)?),
+            None => Tokenizer::find_in(dir)?,
+        };
+        if let Some(t) = &tokenizer {
+            let vocab = cfg.paligemma_lm.vocab_size;
+            anyhow::ensure!(
+                t.vocab_size() <= vocab,
+                "the tokenizer has {} pieces but the checkpoint's vocabulary has {vocab} embeddings: not this model's tokenizer",
+                t.vocab_size()
+            );
+        }
         Ok(Self { model, norm_stats, tokenizer, robot_action_dim: ROBOT_ACTION_DIM })
     }
 
@@ -173,7 +191,7 @@ mod tests {
         std::fs::copy(golden_dir().join("config.json"), dir.join("config.json")).unwrap();
         candle_core::safetensors::save(tensors, dir.join("model.safetensors")).unwrap();
         if tokenizer {
-            std::fs::write(dir.join("tokenizer.model"), crate::tokenizer::tests::tiny_model_bytes()).unwrap();
+            std::fs::write(dir.join("tokenizer.model"), crate::tokenizer::fixture::tiny_model_bytes()).unwrap();
         }
         dir
     }

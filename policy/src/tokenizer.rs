@@ -25,6 +25,8 @@ pub struct Tokenizer {
     unk_id: u32,
     bos_id: u32,
     add_dummy_prefix: bool,
+    /// Number of pieces: every id the tokenizer can emit is below this.
+    vocab_size: usize,
 }
 
 /// openpi's cleaning: strip, `_` → space, newline → space.
@@ -141,6 +143,7 @@ impl Tokenizer {
         }
         ensure!(!pieces.is_empty(), "no pieces (not a SentencePiece model?)");
         ensure!(model_type == 2, "only SentencePiece BPE models are supported (model_type {model_type})");
+        let vocab_size = pieces.len();
         let mut ids = HashMap::new();
         let mut byte_ids = [None; 256];
         for (i, (text, score, kind)) in pieces.into_iter().enumerate() {
@@ -153,7 +156,11 @@ impl Tokenizer {
                 ids.insert(text, (id, score));
             }
         }
-        Ok(Self { ids, byte_ids, unk_id: unk_id as u32, bos_id: bos_id as u32, add_dummy_prefix })
+        Ok(Self { ids, byte_ids, unk_id: unk_id as u32, bos_id: bos_id as u32, add_dummy_prefix, vocab_size })
+    }
+
+    pub fn vocab_size(&self) -> usize {
+        self.vocab_size
     }
 
     pub fn bos_id(&self) -> u32 {
@@ -211,9 +218,11 @@ impl Tokenizer {
     }
 }
 
-#[cfg(test)]
-pub(crate) mod tests {
-    use super::*;
+/// A writer for small SentencePiece models: tests and smoke runs of tiny checkpoints (such as
+/// the golden pi0_tiny, which ships without a tokenizer) need one; real checkpoints use
+/// PaliGemma's own `paligemma_tokenizer.model`.
+pub mod fixture {
+    use super::{BYTE, CONTROL, NORMAL, UNKNOWN};
 
     fn varint(mut v: u64, out: &mut Vec<u8>) {
         loop {
@@ -227,20 +236,20 @@ pub(crate) mod tests {
         }
     }
 
-    fn field_bytes(field: u64, payload: &[u8], out: &mut Vec<u8>) {
+    pub(crate) fn field_bytes(field: u64, payload: &[u8], out: &mut Vec<u8>) {
         varint(field << 3 | 2, out);
         varint(payload.len() as u64, out);
         out.extend_from_slice(payload);
     }
 
-    fn field_varint(field: u64, v: u64, out: &mut Vec<u8>) {
+    pub(crate) fn field_varint(field: u64, v: u64, out: &mut Vec<u8>) {
         varint(field << 3, out);
         varint(v, out);
     }
 
     /// A small Gemma-like SentencePiece BPE model: `<pad>`=0, `<eos>`=1, `<bos>`=2, `<unk>`=3,
     /// then byte pieces, then normal pieces with scores.
-    pub(crate) fn tiny_model_bytes() -> Vec<u8> {
+    pub fn tiny_model_bytes() -> Vec<u8> {
         let mut pieces: Vec<(String, f32, i32)> = vec![
             ("<pad>".into(), 0.0, CONTROL),
             ("<eos>".into(), 0.0, CONTROL),
@@ -272,6 +281,12 @@ pub(crate) mod tests {
         field_bytes(3, &norm, &mut out);
         out
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fixture::*;
+    use super::*;
 
     #[test]
     fn prompt_is_cleaned_bos_prefixed_newline_terminated_and_padded() {

@@ -1,0 +1,47 @@
+//! Bad input through the binary: one clear error line, exit 1, nothing written or lost.
+
+mod common;
+
+use common::eval;
+
+/// Runs the binary and returns its single stderr line, asserting exit code 1.
+fn one_error_line(args: &[&str]) -> String {
+    let out = eval(args);
+    assert_eq!(out.status.code(), Some(1), "{args:?}: {out:?}");
+    let err = String::from_utf8(out.stderr).unwrap();
+    let lines: Vec<&str> = err.trim_end().lines().collect();
+    assert_eq!(lines.len(), 1, "{args:?}: one line, got {err:?}");
+    assert!(lines[0].starts_with("error: "), "{err}");
+    lines[0].to_string()
+}
+
+#[test]
+fn bad_suite_protocol_task_and_trials_are_refused_with_what_to_do() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("never");
+    let o = out.to_str().unwrap();
+    let err = one_error_line(&["--suite", "libero-100", "--out", o]);
+    assert!(err.contains("libero-spatial") && err.contains("libero-long"), "lists the valid suites: {err}");
+    let err = one_error_line(&["--suite", "libero-goal", "--protocol", "octo", "--out", o]);
+    assert!(err.contains("openpi") && err.contains("lerobot") && err.contains("libero-official"), "{err}");
+    let err = one_error_line(&["--suite", "libero-goal", "--tasks", "12", "--out", o]);
+    assert!(err.contains("0..9"), "{err}");
+    let err = one_error_line(&["--suite", "libero-goal", "--trials", "51", "--out", o]);
+    assert!(err.contains("50"), "{err}");
+    assert!(!out.exists(), "nothing was written for refused runs");
+}
+
+#[test]
+fn corrupt_results_are_refused_and_left_untouched() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    std::fs::create_dir(&dir).unwrap();
+    let corrupt = b"{\"suite\": \"libero-goal\", trunc";
+    std::fs::write(dir.join("episodes.jsonl"), corrupt).unwrap();
+    let err = one_error_line(&["--suite", "libero-goal", "--tasks", "0", "--trials", "1", "--out", dir.to_str().unwrap()]);
+    assert!(err.contains("corrupt"), "{err}");
+    let err = one_error_line(&["summarize", dir.to_str().unwrap()]);
+    assert!(err.contains("run.json") || err.contains("corrupt"), "{err}");
+    assert_eq!(std::fs::read(dir.join("episodes.jsonl")).unwrap(), corrupt);
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "no file was added");
+}

@@ -1,0 +1,71 @@
+//! The Rust pi0 through the binary: the golden check command, and a closed-loop LIBERO
+//! episode driven by the golden (untrained) weights.
+
+mod common;
+
+use std::path::PathBuf;
+
+use common::{eval, eval_ok, records};
+
+fn golden_dir() -> PathBuf {
+    geopredict_envs::pyenv::project_root().join("../shared/golden/pi0_tiny")
+}
+
+#[test]
+fn policy_golden_passes_on_pi0_tiny_and_fails_cleanly_without_weights() {
+    let out = eval_ok(&["policy", "golden", golden_dir().to_str().unwrap()]);
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert!(lines.iter().any(|l| l.starts_with("sampled_actions ") && l.contains("max_abs_err=")), "{stdout}");
+    let last = lines.last().unwrap();
+    let n = lines.len() - 1;
+    assert_eq!(*last, format!("golden: {n} of {n} outputs within 1e-4"));
+
+    // A golden folder without its weights: one error line, non-zero exit.
+    let tmp = tempfile::tempdir().unwrap();
+    for f in ["config.json", "pi0_tiny_io.safetensors"] {
+        std::os::unix::fs::symlink(golden_dir().join(f), tmp.path().join(f)).unwrap();
+    }
+    let out = eval(&["policy", "golden", tmp.path().to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(err.starts_with("error: ") && err.trim_end().lines().count() == 1, "{err}");
+}
+
+#[test]
+fn pi0_drives_a_closed_loop_libero_episode() {
+    let tmp = tempfile::tempdir().unwrap();
+    let golden = golden_dir();
+    let golden = golden.to_str().unwrap();
+    let common_args = ["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10"];
+
+    // Without a tokenizer the run is refused before anything is written.
+    let refused_dir = tmp.path().join("refused");
+    let mut args = common_args.to_vec();
+    args.extend(["--policy", "pi0", "--checkpoint", golden, "--out", refused_dir.to_str().unwrap()]);
+    let out = eval(&args);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8(out.stderr).unwrap().contains("--tokenizer"));
+    assert!(!refused_dir.exists());
+
+    // The golden dims have a 1024-entry vocabulary: a small SentencePiece model fits it.
+    let tok = tmp.path().join("tokenizer.model");
+    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    let pi0_dir = tmp.path().join("pi0");
+    let mut args = common_args.to_vec();
+    args.extend(["--policy", "pi0", "--checkpoint", golden, "--tokenizer", tok.to_str().unwrap()]);
+    args.extend(["--out", pi0_dir.to_str().unwrap()]);
+    eval_ok(&args);
+    let rec = &records(&pi0_dir)[0];
+    assert_eq!(rec["steps"], 10);
+    assert!(rec["policy"].as_str().unwrap().starts_with("pi0:"), "{rec}");
+
+    // Its actions moved the arm away from where the zero policy leaves it.
+    let zero_dir = tmp.path().join("zero");
+    let mut args = common_args.to_vec();
+    args.extend(["--out", zero_dir.to_str().unwrap()]);
+    eval_ok(&args);
+    let (a, b) = (&rec["final_eef_pos"], &records(&zero_dir)[0]["final_eef_pos"]);
+    let moved: f64 = (0..3).map(|i| (a[i].as_f64().unwrap() - b[i].as_f64().unwrap()).powi(2)).sum::<f64>().sqrt();
+    assert!(moved > 1e-3, "pi0 moved the end effector {moved} m from the zero policy's");
+}

@@ -1,0 +1,35 @@
+//! Success detection is the simulator's: an init state whose goal already holds is recorded as
+//! a success, and the same task from its own init state (zero policy) as a policy failure.
+
+mod common;
+
+use common::{eval_ok, python_tool, records};
+
+#[test]
+fn goal_state_records_success_and_benchmark_state_records_failure() {
+    let tmp = tempfile::tempdir().unwrap();
+    let goal = tmp.path().join("goal.npy");
+    // The bowl of libero_spatial task 0 placed on the plate through the MuJoCo state; the tool
+    // itself refuses to write a state in which LIBERO's goal check does not hold.
+    python_tool("make_goal_state.py", &["--benchmark", "libero_spatial", "--task", "0", "--out", goal.to_str().unwrap()]);
+
+    let common_args = ["--suite", "libero-spatial", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10"];
+    let solved = tmp.path().join("solved");
+    let mut args = common_args.to_vec();
+    args.extend(["--init-states", goal.to_str().unwrap(), "--out", solved.to_str().unwrap()]);
+    eval_ok(&args);
+    let rec = &records(&solved)[0];
+    assert_eq!(rec["success"], true, "{rec}");
+    assert_eq!(rec["failure_kind"], serde_json::Value::Null);
+    // done arrives on the first executed step, not at the horizon.
+    assert_eq!(rec["steps"], 1, "{rec}");
+
+    let unsolved = tmp.path().join("unsolved");
+    let mut args = common_args.to_vec();
+    args.extend(["--out", unsolved.to_str().unwrap()]);
+    eval_ok(&args);
+    let rec = &records(&unsolved)[0];
+    assert_eq!(rec["success"], false, "{rec}");
+    assert_eq!(rec["failure_kind"], "policy");
+    assert_eq!(rec["steps"], 10);
+}
