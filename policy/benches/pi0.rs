@@ -5,6 +5,7 @@
 //! `cargo bench -p geopredict-policy --bench pi0` (set PI0_BENCH_ITERS to change repetitions).
 
 use geopredict_policy::config::Config;
+use geopredict_policy::tokenizer::{fixture, Tokenizer};
 use geopredict_policy::{Pi0Policy, Policy, PolicyImage, PolicyObservation};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -28,7 +29,9 @@ fn obs(seed: u64) -> PolicyObservation {
     PolicyObservation {
         images: vec![img("base_0_rgb"), img("left_wrist_0_rgb")],
         state: vec![0.1; 8],
-        prompt: String::new(),
+        // A LIBERO-long instruction: with the small fixture vocabulary most of it falls back
+        // to byte tokens, so the prompt fills the 48 text tokens as a real one would.
+        prompt: "put both the alphabet soup and the tomato sauce in the basket".into(),
         noise_seed: seed,
     }
 }
@@ -37,6 +40,7 @@ fn main() -> anyhow::Result<()> {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/pi0_tiny");
     let iters: usize = std::env::var("PI0_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(10);
     let mut policy = Pi0Policy::load(&dir)?;
+    policy.tokenizer = Some(Tokenizer::from_bytes(&fixture::tiny_model_bytes())?);
     println!("pi0 tiny (golden config), {iters} iterations, threads={}", rayon_threads());
     for b in [1usize, 2] {
         let batch: Vec<_> = (0..b as u64).map(obs).collect();

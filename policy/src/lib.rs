@@ -51,6 +51,28 @@ pub struct PolicyObservation {
 pub struct PolicyOutput {
     /// Action chunk, `[horizon][action_dim]`, in the robot's action space (LIBERO: 7-D).
     pub actions: Vec<Vec<f32>>,
+    /// What the policy predicts besides actions (GeoPredict's future tracks and depth), for
+    /// logging only; `None` for policies that predict nothing else (pi0, zero).
+    pub predictions: Option<Predictions>,
+}
+
+/// Auxiliary predictions a policy may return with its actions (GeoPredict).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Predictions {
+    /// Future 3D track of each keypoint, `[K][H+1]` points in world metres.
+    pub tracks: Vec<Vec<[f32; 3]>>,
+    /// Predicted depth per camera, rendered from the predicted Gaussians.
+    pub depth: Vec<PredictedDepth>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictedDepth {
+    /// The env camera the depth is rendered for, e.g. `agentview`.
+    pub camera: String,
+    pub height: usize,
+    pub width: usize,
+    /// Row-major metres.
+    pub depth_m: Vec<f32>,
 }
 
 /// A policy: a batch of observations in, one action chunk per observation out.

@@ -163,6 +163,7 @@ impl Policy for Pi0Policy {
                         a
                     })
                     .collect(),
+                predictions: None,
             })
             .collect())
     }

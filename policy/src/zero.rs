@@ -24,7 +24,7 @@ impl Policy for ZeroPolicy {
         let hold = vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
         Ok(batch
             .iter()
-            .map(|_| PolicyOutput { actions: vec![hold.clone(); self.horizon] })
+            .map(|_| PolicyOutput { actions: vec![hold.clone(); self.horizon], predictions: None })
             .collect())
     }
 }

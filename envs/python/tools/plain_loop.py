@@ -49,6 +49,8 @@ def main():
         env.seed(args.seed)
         env.reset()
         env.sim.reset()
+        for robot in env.env.robots:  # as the worker does: each episode from a fresh gripper command
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         env.set_init_state(init_states[k])
         for _ in range(args.wait_steps):
             env.step(wait)
