@@ -11,4 +11,4 @@ export CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-2}"
 
 cargo run --release --quiet -p geopredict-harness -- setup --stack reference
 # One test at a time: the closed-loop tests each start LIBERO workers that want both cores.
-cargo test --release --workspace -- --test-threads=1
+cargo test --release --workspace --no-fail-fast -- --test-threads=1

@@ -47,7 +47,10 @@ pub fn wilson_95(successes: usize, n: usize) -> (f64, f64) {
     let denom = 1.0 + z * z / n_f;
     let centre = (p + z * z / (2.0 * n_f)) / denom;
     let half = z * (p * (1.0 - p) / n_f + z * z / (4.0 * n_f * n_f)).sqrt() / denom;
-    ((centre - half).max(0.0) * 100.0, (centre + half).min(1.0) * 100.0)
+    // The bounds are exactly 0 and 1 at 0 and n successes; rounding would leave ~1e-16.
+    let lo = if successes == 0 { 0.0 } else { (centre - half).max(0.0) };
+    let hi = if successes == n { 1.0 } else { (centre + half).min(1.0) };
+    (lo * 100.0, hi * 100.0)
 }
 
 fn row(suite: &str, task_index: Option<usize>, task_name: &str, recs: &[&EpisodeRecord]) -> Row {
@@ -196,6 +199,7 @@ mod tests {
         assert_eq!(lo, 0.0);
         assert!((hi - 7.13).abs() < 0.05, "{hi}");
         assert_eq!(wilson_95(0, 0), (0.0, 0.0));
+        assert_eq!(wilson_95(5, 5).1, 100.0);
     }
 
     #[test]
