@@ -313,7 +313,7 @@ mod tests {
         let path = dir.path().join("s.npy");
         let header = "{'descr': '<f8', 'fortran_order': False, 'shape': (3, 47), }";
         let mut h = header.to_string();
-        while (10 + h.len() + 1) % 64 != 0 {
+        while !(10 + h.len() + 1).is_multiple_of(64) {
             h.push(' ');
         }
         h.push('\n');

@@ -96,10 +96,6 @@ impl WorkerPool {
         Ok(Worker { child, stdin, generation })
     }
 
-    pub fn len(&self) -> usize {
-        self.workers.len()
-    }
-
     pub fn generation(&self, id: usize) -> u64 {
         self.workers[id].generation
     }

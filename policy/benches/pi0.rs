@@ -1,6 +1,7 @@
-//! Speed of one pi0 action chunk on the golden tiny config: prefix (SigLIP + LM pass filling
-//! the KV cache) and the 10 expert steps timed separately, at batch 1 and 2, plus peak memory
-//! (VmHWM) and the paper config's FLOPs per chunk.
+//! Speed of one pi0 action chunk on the golden tiny config (two cameras and a LIBERO prompt, as
+//! the harness feeds it): prefix (SigLIP + LM pass filling the KV cache) and the 10 expert
+//! steps timed separately, the whole chunk through `infer` at batch 1 and 2, peak memory
+//! (VmHWM), and the paper config's FLOPs per chunk.
 //!
 //! `cargo bench -p geopredict-policy --bench pi0` (set PI0_BENCH_ITERS to change repetitions).
 
@@ -42,42 +43,32 @@ fn main() -> anyhow::Result<()> {
     let mut policy = Pi0Policy::load(&dir)?;
     policy.tokenizer = Some(Tokenizer::from_bytes(&fixture::tiny_model_bytes())?);
     println!("pi0 tiny (golden config), {iters} iterations, threads={}", rayon_threads());
+    // The prefix (SigLIP on both cameras + the LM pass filling the KV cache) and the 10 expert
+    // steps, timed apart on one sample: `infer` runs exactly this per sample, samples in parallel.
+    let one = [obs(0)];
+    policy.infer(&one)?; // warm-up
+    let (mut prefix_ms, mut steps_ms) = (Vec::new(), Vec::new());
+    for _ in 0..iters {
+        let t0 = Instant::now();
+        let inputs = policy.inputs(&one)?;
+        let st = policy.model.prepare_compact(&inputs)?;
+        let t1 = Instant::now();
+        let _ = policy.model.denoise(&st, &policy.noise(&one)?)?.to_vec3::<f32>()?;
+        prefix_ms.push((t1 - t0).as_secs_f64() * 1e3);
+        steps_ms.push(t1.elapsed().as_secs_f64() * 1e3);
+    }
+    println!("one sample: prefix {}, 10 expert steps {}", stats(&prefix_ms), stats(&steps_ms));
     for b in [1usize, 2] {
         let batch: Vec<_> = (0..b as u64).map(obs).collect();
         policy.infer(&batch)?; // warm-up
-        let (mut prefix_ms, mut steps_ms, mut total_ms) = (0.0, 0.0, 0.0);
+        let mut ms = Vec::new();
         for _ in 0..iters {
-            let t0 = Instant::now();
-            let inputs = policy.inputs(&batch)?;
-            let noise = policy.noise(&batch)?;
-            let st = policy.model.prepare_compact(&inputs)?;
-            let t1 = Instant::now();
-            let x = policy.model.denoise(&st, &noise)?;
-            let _ = x.to_vec3::<f32>()?;
-            let t2 = Instant::now();
+            let t = Instant::now();
             policy.infer(&batch)?;
-            let t3 = Instant::now();
-            prefix_ms += (t1 - t0).as_secs_f64() * 1e3;
-            steps_ms += (t2 - t1).as_secs_f64() * 1e3;
-            total_ms += (t3 - t2).as_secs_f64() * 1e3;
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        let n = iters as f64;
-        let inputs = policy.inputs(&batch)?;
-        let t0 = Instant::now();
-        for _ in 0..iters {
-            let _ = policy.model.embed_images(&inputs.images)?;
-        }
-        let vision_ms = t0.elapsed().as_secs_f64() * 1e3 / iters as f64;
-        println!(
-            "batch {b}: vision towers alone {vision_ms:.1} ms (inside the prefix time)"
-        );
-        println!(
-            "batch {b}: {:.1} ms per chunk via infer ({:.1} ms per sample); prefix {:.1} ms, 10 expert steps {:.1} ms",
-            total_ms / n,
-            total_ms / n / b as f64,
-            prefix_ms / n,
-            steps_ms / n
-        );
+        let mean = ms.iter().sum::<f64>() / ms.len() as f64;
+        println!("batch {b}: {} per chunk via infer ({:.1} ms per sample)", stats(&ms), mean / b as f64);
     }
     println!("peak memory (VmHWM): {:.1} MiB", vm_hwm_mib());
     let f = Config::pi0_paper().flops_per_chunk();
@@ -91,6 +82,13 @@ fn main() -> anyhow::Result<()> {
         tiny.total() / 1e9
     );
     Ok(())
+}
+
+/// "mean X ms (min Y)": the mean is the number to report, the min shows the noise floor.
+fn stats(ms: &[f64]) -> String {
+    let mean = ms.iter().sum::<f64>() / ms.len() as f64;
+    let min = ms.iter().copied().fold(f64::INFINITY, f64::min);
+    format!("mean {mean:.1} ms (min {min:.1})")
 }
 
 fn rayon_threads() -> String {

@@ -119,9 +119,9 @@ impl Config {
             "PaliGemma LM and action expert must share heads/kv_heads/head_dim"
         );
         anyhow::ensure!(lm.num_heads % lm.num_kv_heads == 0, "num_heads must be a multiple of num_kv_heads");
-        anyhow::ensure!(self.vision.width % self.vision.num_heads == 0, "vision width not divisible by heads");
-        anyhow::ensure!(self.vision.image_size % self.vision.patch_size == 0, "image_size % patch_size != 0");
-        anyhow::ensure!(self.action_expert.width % 2 == 0, "time embedding needs an even expert width");
+        anyhow::ensure!(self.vision.width.is_multiple_of(self.vision.num_heads), "vision width not divisible by heads");
+        anyhow::ensure!(self.vision.image_size.is_multiple_of(self.vision.patch_size), "image_size % patch_size != 0");
+        anyhow::ensure!(self.action_expert.width.is_multiple_of(2), "time embedding needs an even expert width");
         anyhow::ensure!(lm.vocab_size > 0, "paligemma_lm.vocab_size missing");
         Ok(())
     }

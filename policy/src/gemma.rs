@@ -111,7 +111,7 @@ impl DecoderLayer {
         let x = (x + self.o_proj.forward(attn)?)?;
         let h = self.gate_up.forward(&self.post_attention_layernorm.forward(&x)?)?;
         let gu = split_last(&h, &[self.mlp_dim, self.mlp_dim])?;
-        let h = (gu[0].gelu()? * &gu[1])?; // gelu is the tanh approximation, as in Gemma
+        let h = (crate::fastmath::gelu_tanh(&gu[0])? * &gu[1])?; // gelu is the tanh approximation, as in Gemma
         x + self.down_proj.forward(&h)?
     }
 }

@@ -86,13 +86,30 @@ impl Module for RmsNorm {
 /// Value used by openpi for masked logits (finite, so fully masked rows become uniform).
 pub const BIG_NEG: f32 = -2.381_976_3e38;
 
+/// Largest head dim the fused CPU attention kernel is used for (measured: faster at 16, slower
+/// at 64 than candle's GEMMs).
+pub const FUSED_MAX_HEAD_DIM: usize = 32;
+
 /// Scaled dot-product attention with grouped kv heads.
 ///
 /// `q`: `[B, Lq, H, D]` already scaled; `k`, `v`: `[B, Lk, G, D]` with `H % G == 0` (query head
 /// `n` uses kv head `n / (H/G)`); `bias`: additive `[B, 1, Lq, 1, Lk]` (0 or [`BIG_NEG`]).
 /// Returns `[B, Lq, H*D]`. With one kv head (Gemma MQA) no transpose is needed at all: the
 /// query heads are folded into the rows of one GEMM against the shared keys.
+/// On CPU (f32) with head dims up to [`FUSED_MAX_HEAD_DIM`] this runs the fused kernel
+/// [`crate::fastmath::attention`]: GEMMs with a 16-long inner dimension (the tiny Gemma
+/// experts) reach ~10 GFLOP/s, and the fused kernel is 1.7x faster there; from 64 up (SigLIP)
+/// the GEMMs win. Elsewhere it runs [`attention_tensors`].
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    if q.device().is_cpu() && q.dtype() == DType::F32 && q.dim(3)? <= FUSED_MAX_HEAD_DIM {
+        return crate::fastmath::attention(q, k, v, bias);
+    }
+    attention_tensors(q, k, v, bias)
+}
+
+/// [`attention`] as candle tensor ops (any device; the reference the fused kernel is tested
+/// against).
+pub fn attention_tensors(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let (b, lq, h, d) = q.dims4()?;
     let (_, lk, g, _) = k.dims4()?;
     let hg = h / g;
@@ -157,17 +174,23 @@ mod tests {
     fn attention_matches_naive_for_mqa_and_grouped_heads() {
         let dev = Device::Cpu;
         for g in [1usize, 2, 4] {
-            let (b, lq, lk, h, d) = (2, 5, 7, 4, 3);
+            let (b, lq, lk, h, d) = (2, 5, 37, 4, 3); // 37 keys: one full register block and a tail
             let q = Tensor::randn(0f32, 1., (b, lq, h, d), &dev).unwrap();
             let k = Tensor::randn(0f32, 1., (b, lk, g, d), &dev).unwrap();
             let v = Tensor::randn(0f32, 1., (b, lk, g, d), &dev).unwrap();
             let mask: Vec<f32> =
                 (0..b * lq * lk).map(|i| if i % 3 == 0 { BIG_NEG } else { 0.0 }).collect();
             let bias = Tensor::from_vec(mask, (b, 1, lq, 1, lk), &dev).unwrap();
-            let got = attention(&q, &k, &v, Some(&bias)).unwrap();
             let want = naive(&q, &k, &v, &bias);
-            let err = (got - want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(err < 1e-5, "g={g} err={err}");
+            for got in [attention(&q, &k, &v, Some(&bias)).unwrap(), attention_tensors(&q, &k, &v, Some(&bias)).unwrap()] {
+                let err = (got - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(err < 1e-5, "g={g} err={err}");
+            }
+            // No bias: every key attended.
+            let zero = bias.zeros_like().unwrap();
+            let got = attention(&q, &k, &v, None).unwrap();
+            let err = (got - naive(&q, &k, &v, &zero)).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-5, "g={g} no bias: err={err}");
         }
     }
 

@@ -8,6 +8,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod fastmath;
 pub mod gemma;
 pub mod golden;
 pub mod layers;

@@ -146,9 +146,16 @@ impl Pi0 {
 
     /// SigLIP + projector on all cameras at once (cameras stacked on the batch axis).
     pub fn embed_images(&self, images: &[Tensor]) -> Result<Vec<Tensor>> {
+        use rayon::prelude::*;
         let b = images[0].dim(0)?;
         let all = Tensor::cat(images, 0)?;
-        let tokens = self.projector.forward(&self.vision.forward(&all)?)?;
+        // One tower pass per image, in parallel: candle runs its element-wise ops on one
+        // thread, so two images side by side keep both cores busy between GEMMs.
+        let per_image: Vec<Tensor> = (0..all.dim(0)?)
+            .into_par_iter()
+            .map(|i| self.projector.forward(&self.vision.forward(&all.narrow(0, i, 1)?)?))
+            .collect::<Result<_>>()?;
+        let tokens = Tensor::cat(&per_image, 0)?;
         (0..images.len()).map(|c| tokens.narrow(0, c * b, b)).collect()
     }
 

@@ -141,31 +141,37 @@ impl Policy for Pi0Policy {
         "pi0"
     }
 
+    /// Each observation is sampled on its own, all of them in parallel: on CPU the per-op
+    /// overhead of candle's element-wise ops is single-threaded, so independent samples side by
+    /// side use the cores better than one batched pass (measured: 491 vs 546 ms at batch 2),
+    /// and a sample's actions cannot depend on what it was batched with.
     fn infer(&mut self, batch: &[PolicyObservation]) -> Result<Vec<PolicyOutput>> {
-        if batch.is_empty() {
-            return Ok(Vec::new());
-        }
-        let inputs = self.inputs(batch)?;
+        use rayon::prelude::*;
+        let this = &*self;
+        batch.par_iter().map(|obs| this.infer_one(obs)).collect()
+    }
+}
+
+impl Pi0Policy {
+    fn infer_one(&self, obs: &PolicyObservation) -> Result<PolicyOutput> {
+        let one = std::slice::from_ref(obs);
+        let inputs = self.inputs(one)?;
         let st = self.model.prepare_compact(&inputs)?;
-        let actions = self.model.denoise(&st, &self.noise(batch)?)?;
+        let actions = self.model.denoise(&st, &self.noise(one)?)?;
         let actions: Vec<Vec<Vec<f32>>> = actions.to_vec3()?;
         let dim = self.robot_action_dim.min(self.model.cfg.action_dim);
-        Ok(actions
+        let chunk = actions.into_iter().next().expect("one sample in, one chunk out");
+        let actions = chunk
             .into_iter()
-            .map(|chunk| PolicyOutput {
-                actions: chunk
-                    .into_iter()
-                    .map(|mut a| {
-                        if let Some(ns) = &self.norm_stats {
-                            ns.actions.unnormalize(&mut a);
-                        }
-                        a.truncate(dim);
-                        a
-                    })
-                    .collect(),
-                predictions: None,
+            .map(|mut a| {
+                if let Some(ns) = &self.norm_stats {
+                    ns.actions.unnormalize(&mut a);
+                }
+                a.truncate(dim);
+                a
             })
-            .collect())
+            .collect();
+        Ok(PolicyOutput { actions, predictions: None })
     }
 }
 
@@ -256,9 +262,10 @@ mod tests {
         let mut p = Pi0Policy::load(&dir).unwrap();
         let (a, b) = (obs(3, "pick up the bowl"), obs(4, "pick_up the\nbowl"));
         let both = p.infer(&[a.clone(), b.clone()]).unwrap();
-        let alone = p.infer(&[b.clone()]).unwrap();
+        let alone = p.infer(std::slice::from_ref(&b)).unwrap();
         let diff = both[1].actions.iter().flatten().zip(alone[0].actions.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-        assert!(diff < 1e-4, "batching changed the result by {diff}");
+        // Samples are computed one by one, so batching changes nothing at all.
+        assert_eq!(diff, 0.0, "batching changed the result by {diff}");
         assert_ne!(both[0], both[1]);
         let (ids, mask) = p.tokens("pick up the bowl").unwrap();
         assert_eq!(ids[0], 2);

@@ -102,7 +102,7 @@ impl EncoderLayer {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = (x + self.self_attn.forward(&self.layer_norm1.forward(x)?)?)?;
-        let h = self.fc1.forward(&self.layer_norm2.forward(&x)?)?.gelu()?; // tanh approximation
+        let h = crate::fastmath::gelu_tanh(&self.fc1.forward(&self.layer_norm2.forward(&x)?)?)?; // tanh approximation
         x + self.fc2.forward(&h)?
     }
 }

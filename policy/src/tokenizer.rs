@@ -31,7 +31,7 @@ pub struct Tokenizer {
 
 /// openpi's cleaning: strip, `_` → space, newline → space.
 pub fn clean_prompt(prompt: &str) -> String {
-    prompt.trim().replace('_', " ").replace('\n', " ")
+    prompt.trim().replace(['_', '\n'], " ")
 }
 
 struct Reader<'a> {
