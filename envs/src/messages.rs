@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 1;
+pub const WORKER_PROTOCOL_VERSION: u32 = 2;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -45,6 +45,9 @@ pub struct ResetRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepRequest {
     pub actions: Vec<Vec<f64>>,
+    /// Also observe after every step but the last (for recordings); costs a render read-out
+    /// and a transfer per step.
+    pub observe_each_step: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -86,7 +89,10 @@ pub struct Stepped {
     pub steps_run: u32,
     /// `done` of the last step run (LIBERO: the task's success predicate holds).
     pub done: bool,
+    /// The observation after the last step run.
     pub obs: Observation,
+    /// With `observe_each_step`: the observations after each earlier step, in order.
+    pub intermediate: Vec<Observation>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -180,7 +186,7 @@ mod tests {
 
     #[test]
     fn observation_round_trips_through_messagepack() {
-        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs() });
+        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs(), intermediate: vec![sample_obs()] });
         let bytes = rmp_serde::to_vec_named(&msg).unwrap();
         let back: FromWorker = rmp_serde::from_slice(&bytes).unwrap();
         assert_eq!(back, msg);

@@ -93,51 +93,65 @@ pub fn project_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("envs/ has a parent").to_path_buf()
 }
 
-/// Where a stack's venv lives: `$GEOPREDICT_VENV_DIR/<stack>` or `<project>/.venv/<stack>`.
-pub fn venv_dir(stack: Stack) -> PathBuf {
-    let base = std::env::var_os("GEOPREDICT_VENV_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| project_root().join(".venv"));
-    base.join(stack.name())
+/// Where the project's venvs live: `$GEOPREDICT_VENV_DIR` or `<project>/.venv`.
+fn venv_base() -> PathBuf {
+    std::env::var_os("GEOPREDICT_VENV_DIR").map(PathBuf::from).unwrap_or_else(|| project_root().join(".venv"))
 }
 
-fn lock_digest(stack: Stack) -> String {
-    let mut h = Sha256::new();
-    h.update(stack.lock().as_bytes());
-    format!("{:x}", h.finalize())
+/// Where a stack's venv lives: `<venv base>/<stack>`.
+pub fn venv_dir(stack: Stack) -> PathBuf {
+    venv_base().join(stack.name())
+}
+
+/// The viewer tools' lock: the pip `rerun-sdk` of the Rust `rerun` crate's version (its
+/// `rerun` CLI reads our .rrd files back), apart from the LIBERO stacks because it needs numpy 2.
+pub const VIEWER_LOCK: &str = include_str!("../python/requirements-viewer.txt");
+
+/// The venv holding the `rerun` CLI, installed on first use.
+pub fn ensure_viewer() -> Result<PathBuf> {
+    let venv = venv_base().join("viewer");
+    ensure_venv("viewer", VIEWER_LOCK, &venv, false)?;
+    Ok(venv)
 }
 
 /// Returns the stack's venv, installing it (and the EGL packages) first if needed.
 /// Safe to call from several processes at once: installs are serialised by a file lock.
 pub fn ensure(stack: Stack) -> Result<PythonEnv> {
     let venv = venv_dir(stack);
-    let env = PythonEnv { stack, venv: venv.clone() };
+    ensure_venv(stack.name(), stack.lock(), &venv, true)?;
+    Ok(PythonEnv { stack, venv })
+}
+
+/// Installs `lock` (a full `pip freeze`) into `venv` unless its marker says it is there.
+fn ensure_venv(name: &str, lock: &str, venv: &Path, needs_egl: bool) -> Result<()> {
     let marker = venv.join(".geopredict-lock-sha256");
-    let want = lock_digest(stack);
+    let want = format!("{:x}", Sha256::digest(lock.as_bytes()));
     let installed = |m: &Path| fs::read_to_string(m).map(|s| s.trim() == want).unwrap_or(false);
     if installed(&marker) {
-        return Ok(env);
+        return Ok(());
     }
     let parent = venv.parent().context("venv dir has no parent")?;
     fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
-    let lock_file = File::create(parent.join(format!(".{}.install-lock", stack.name())))?;
+    let lock_file = File::create(parent.join(format!(".{name}.install-lock")))?;
     // SAFETY: flock on a file descriptor we own; released when `lock_file` drops.
     if unsafe { libc::flock(lock_file.as_raw_fd(), libc::LOCK_EX) } != 0 {
         bail!("could not lock {} for the Python install", parent.display());
     }
     if installed(&marker) {
-        return Ok(env); // another process installed it while we waited
+        return Ok(()); // another process installed it while we waited
     }
-    ensure_egl_packages()?;
-    install(stack, &venv)?;
+    if needs_egl {
+        ensure_egl_packages()?;
+    }
+    install(name, lock, venv)?;
     fs::write(&marker, format!("{want}\n"))?;
-    Ok(env)
+    Ok(())
 }
 
-fn install(stack: Stack, venv: &Path) -> Result<()> {
+fn install(name: &str, lock: &str, venv: &Path) -> Result<()> {
     let python = BUILD_PYTHON.unwrap_or("python3");
     eprintln!(
-        "geopredict-eval: installing the pinned Python environment ({stack} stack) into {} (first use, about a minute)",
+        "geopredict-eval: installing the pinned Python environment ({name}) into {} (first use, about a minute)",
         venv.display()
     );
     if venv.exists() {
@@ -145,7 +159,7 @@ fn install(stack: Stack, venv: &Path) -> Result<()> {
     }
     run(Command::new(python).args(["-m", "venv"]).arg(venv), "creating the venv")?;
     let lock_path = venv.join("requirements.lock.txt");
-    fs::write(&lock_path, stack.lock())?;
+    fs::write(&lock_path, lock)?;
     let pip = venv.join("bin").join("pip");
     run(
         Command::new(&pip).args(["install", "--quiet", "--disable-pip-version-check", "--no-deps", "-r"]).arg(&lock_path),

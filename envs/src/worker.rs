@@ -85,14 +85,18 @@ fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
     let Some(e) = env else { bail!("step before any successful reset") };
     let mut steps_run = 0;
     let mut done = false;
-    for action in &req.actions {
+    let mut intermediate = Vec::new();
+    for (i, action) in req.actions.iter().enumerate() {
         done = e.step(action)?;
         steps_run += 1;
         if done {
             break;
         }
+        if req.observe_each_step && i + 1 < req.actions.len() {
+            intermediate.push(e.observe()?);
+        }
     }
-    Ok(Stepped { steps_run, done, obs: e.observe()? })
+    Ok(Stepped { steps_run, done, obs: e.observe()?, intermediate })
 }
 
 /// Duplicates fd 1 for the protocol and points fd 1 at stderr.

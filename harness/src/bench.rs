@@ -149,6 +149,8 @@ fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> R
         fast_render: false,
         init_states: None,
         stack: args.stack,
+        rerun: crate::recording::KeepRecordings::Off,
+        video: crate::recording::KeepRecordings::Off,
         out: Some(PathBuf::from(out)),
     };
     let spec = run_args.lower()?;

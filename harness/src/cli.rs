@@ -8,6 +8,7 @@ use clap::{Args, Parser, Subcommand};
 use geopredict_envs::pyenv::Stack;
 
 use crate::protocol::{resolve_suites, Protocol, Suite};
+use crate::recording::KeepRecordings;
 
 #[derive(Debug, Parser)]
 #[command(name = "geopredict-eval", version, about = "Simulation-in-the-loop evaluation of GeoPredict / pi0 policies on LIBERO")]
@@ -27,6 +28,9 @@ pub enum Command {
     Setup {
         #[arg(long, default_value = "reference")]
         stack: Stack,
+        /// Also install the viewer tools (pip rerun-sdk==0.36.3) into .venv/viewer.
+        #[arg(long)]
+        viewer: bool,
     },
     /// Env-steps/s of geopredict-eval (zero policy) beside a plain Python loop, 1 and 2 processes.
     Bench(BenchArgs),
@@ -91,6 +95,13 @@ pub struct RunArgs {
     /// Python stack: reference (mujoco 2.3.7, the published numbers' stack) or current.
     #[arg(long, default_value = "reference")]
     pub stack: Stack,
+    /// Rerun recording per episode in <out>/recordings/: `off`, `failures` (episodes that did
+    /// not succeed) or `all`. Open one with `rerun FILE.rrd` (pip rerun-sdk==0.36.3).
+    #[arg(long, value_enum, default_value = "failures")]
+    pub rerun: KeepRecordings,
+    /// mp4 per episode in <out>/videos/ (cameras side by side, 20 fps): `off`, `failures`, `all`.
+    #[arg(long, value_enum, default_value = "off")]
+    pub video: KeepRecordings,
     /// Output folder (default: results/<suite>_<policy>_<protocol>_<UTC time>). An existing
     /// folder of the same protocol and policy is resumed.
     #[arg(long)]
@@ -134,6 +145,8 @@ pub struct RunSpec {
     pub protocol: Protocol,
     pub init_states: Option<PathBuf>,
     pub stack: Stack,
+    pub rerun: KeepRecordings,
+    pub video: KeepRecordings,
     pub out: PathBuf,
 }
 
@@ -196,6 +209,8 @@ impl RunArgs {
             protocol,
             init_states: self.init_states.clone(),
             stack: self.stack,
+            rerun: self.rerun,
+            video: self.video,
             out,
         })
     }

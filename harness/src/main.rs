@@ -30,9 +30,13 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             print!("{}", s.markdown());
             Ok(ExitCode::SUCCESS)
         }
-        Some(Command::Setup { stack }) => {
+        Some(Command::Setup { stack, viewer }) => {
             let env = geopredict_envs::pyenv::ensure(stack)?;
             println!("{} stack ready in {}", stack, env.venv.display());
+            if viewer {
+                let venv = geopredict_envs::pyenv::ensure_viewer()?;
+                println!("viewer ready: {}", venv.join("bin").join("rerun").display());
+            }
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Bench(args)) => {

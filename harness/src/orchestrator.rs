@@ -17,6 +17,7 @@ use geopredict_policy::Policy;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::protocol::{Protocol, Suite};
+use crate::recording::{episode_file_stem, Recorder, RecorderMsg};
 use crate::records::{EpisodeRecord, FailureKind, RunDir};
 use crate::transform::policy_observation;
 use crate::workers::{Event, WorkerPool};
@@ -99,6 +100,9 @@ struct Running {
     replans: u64,
     infra_retries: u32,
     last_eef: [f64; 3],
+    /// Recording id (unique per attempt) and the actions of the last step request, to log.
+    rec_id: u64,
+    sent: Vec<Vec<f32>>,
 }
 
 enum Slot {
@@ -125,6 +129,9 @@ pub struct Orchestrator<'a> {
     pub workers: usize,
     pub interrupted: Arc<AtomicBool>,
     pub show_progress: bool,
+    /// Per-episode recordings, when asked for.
+    pub recorder: Option<&'a Recorder>,
+    pub next_rec_id: std::cell::Cell<u64>,
 }
 
 impl Orchestrator<'_> {
@@ -189,16 +196,33 @@ impl Orchestrator<'_> {
                             }
                             (Slot::Busy(mut ep), FromWorker::EpisodeStarted(s)) => {
                                 ep.env_build_s = s.env_build_s.unwrap_or(0.0);
-                                ep.task = Some(s.task);
                                 ep.last_eef = s.obs.eef_pos;
+                                if let Some(r) = self.recorder {
+                                    r.send(RecorderMsg::Start {
+                                        id: ep.rec_id,
+                                        stem: episode_file_stem(&ep.plan.suite, ep.plan.env.task_index, ep.plan.init_state_index),
+                                        description: describe_episode(&ep.plan, &s.task),
+                                    });
+                                    r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(s.obs.clone()), executed: None });
+                                }
+                                ep.task = Some(s.task);
                                 Slot::NeedsActions(ep, Box::new(s.obs))
                             }
                             (Slot::Busy(mut ep), FromWorker::Stepped(s)) => {
+                                if let Some(r) = self.recorder {
+                                    // The observations after steps 1..n-1 of the request, then after step n.
+                                    for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
+                                        let sim_step = (ep.steps + i + 1) as i64;
+                                        let executed = ep.sent.get(i).cloned();
+                                        let obs = obs.clone();
+                                        r.send(RecorderMsg::Step { id: ep.rec_id, sim_step, obs: Box::new(obs), executed });
+                                    }
+                                }
                                 ep.steps += s.steps_run as usize;
                                 ep.last_eef = s.obs.eef_pos;
                                 if s.done || ep.steps >= ep.plan.max_steps {
                                     let rec = self.record(&ep, s.done, None);
-                                    self.finish(run_dir, &bar, &mut out, rec)?;
+                                    self.finish(run_dir, &bar, &mut out, rec, ep.rec_id)?;
                                     Slot::Idle
                                 } else {
                                     Slot::NeedsActions(ep, Box::new(s.obs))
@@ -243,6 +267,8 @@ impl Orchestrator<'_> {
             wait_action: self.protocol.wait_action.clone(),
         };
         pool.send(id, &ToWorker::Reset(req))?;
+        let rec_id = self.next_rec_id.get();
+        self.next_rec_id.set(rec_id + 1);
         Ok(Running {
             plan,
             task: None,
@@ -253,6 +279,8 @@ impl Orchestrator<'_> {
             replans: 0,
             infra_retries,
             last_eef: [0.0; 3],
+            rec_id,
+            sent: Vec::new(),
         })
     }
 
@@ -271,14 +299,24 @@ impl Orchestrator<'_> {
         if outputs.len() != batch.len() {
             bail!("policy returned {} outputs for {} observations", outputs.len(), batch.len());
         }
-        for (&i, output) in waiting.iter().zip(outputs) {
+        for (k, (&i, output)) in waiting.iter().zip(outputs).enumerate() {
             let Slot::NeedsActions(mut ep, _) = std::mem::replace(&mut slots[i], Slot::Idle) else { unreachable!() };
             let n = self.protocol.replan_steps.min(ep.plan.max_steps - ep.steps).min(output.actions.len());
             if n == 0 || output.actions.iter().take(n).any(|a| a.len() != 7) {
                 bail!("policy {} returned a chunk that is not [horizon >= 1][7]", self.policy.name());
             }
             let actions = output.actions[..n].iter().map(|a| a.iter().map(|&x| x as f64).collect()).collect();
-            pool.send(i, &ToWorker::Step(StepRequest { actions }))?;
+            pool.send(i, &ToWorker::Step(StepRequest { actions, observe_each_step: self.recorder.is_some() }))?;
+            if let Some(r) = self.recorder {
+                ep.sent = output.actions[..n].to_vec();
+                r.send(RecorderMsg::Replan {
+                    id: ep.rec_id,
+                    replan: ep.replans as i64,
+                    sim_step: ep.steps as i64,
+                    chunk: output.actions.clone(),
+                    inputs: batch[k].images.clone(),
+                });
+            }
             ep.replans += 1;
             slots[i] = Slot::Busy(ep);
         }
@@ -332,15 +370,26 @@ impl Orchestrator<'_> {
             message.lines().last().unwrap_or(message)
         ));
         if ep.infra_retries < MAX_INFRA_RETRIES {
+            if let Some(r) = self.recorder {
+                r.send(RecorderMsg::Discard { id: ep.rec_id });
+            }
             // The retry starts the episode from scratch, so the record is as if it ran once.
             queue.push_front((ep.plan, ep.infra_retries + 1));
             return Ok(());
         }
         let rec = self.record(&ep, false, Some(message.to_string()));
-        self.finish(run_dir, bar, out, rec)
+        self.finish(run_dir, bar, out, rec, ep.rec_id)
     }
 
-    fn finish(&self, run_dir: &mut RunDir, bar: &ProgressBar, out: &mut RunOutcome, rec: EpisodeRecord) -> Result<()> {
+    fn finish(&self, run_dir: &mut RunDir, bar: &ProgressBar, out: &mut RunOutcome, rec: EpisodeRecord, rec_id: u64) -> Result<()> {
+        if let Some(r) = self.recorder {
+            let outcome = match (&rec.failure_kind, &rec.error) {
+                (None, _) => format!("success after {} steps", rec.steps),
+                (Some(FailureKind::Policy), _) => format!("failure (policy): not done after {} steps", rec.steps),
+                (Some(FailureKind::Infra), e) => format!("failure (infra): {}", e.as_deref().unwrap_or("")),
+            };
+            r.send(RecorderMsg::Finish { id: rec_id, outcome, success: rec.success });
+        }
         run_dir.append(&rec)?;
         out.new_records.push(rec);
         let successes = run_dir.previous.iter().chain(&out.new_records).filter(|r| r.success).count();
@@ -365,6 +414,14 @@ impl Orchestrator<'_> {
 fn take_next(queue: &mut VecDeque<(EpisodePlan, u32)>, env: Option<&EnvSpec>) -> Option<(EpisodePlan, u32)> {
     let pos = env.and_then(|e| queue.iter().position(|(p, _)| &p.env == e)).unwrap_or(0);
     queue.remove(pos)
+}
+
+/// The task card of a recording.
+fn describe_episode(plan: &EpisodePlan, task: &TaskInfo) -> String {
+    format!(
+        "# {}\n\n{} task {}: `{}`, init state {}, seed {}, at most {} policy steps",
+        task.instruction, plan.suite, plan.env.task_index, task.name, plan.init_state_index, plan.seed, plan.max_steps
+    )
 }
 
 fn message_name(msg: &FromWorker) -> &'static str {

@@ -10,6 +10,7 @@ use geopredict_policy::{Pi0Policy, Policy, ZeroPolicy};
 
 use crate::cli::RunSpec;
 use crate::orchestrator::{plan_episodes, Orchestrator};
+use crate::recording::{Recorder, RecordingConfig};
 use crate::records::{read_records, RunDir, RunInfo};
 use crate::summary::{summarize, Summary};
 
@@ -72,6 +73,8 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
     // Refuse a folder of another protocol before installing or spawning anything.
     let mut run_dir = RunDir::open(&spec.out, &info)?;
     let python = pyenv::ensure(spec.stack).context("preparing the Python environment")?;
+    let recording = RecordingConfig { rerun: spec.rerun, video: spec.video, python: python.python() };
+    let recorder = if recording.any() { Some(Recorder::spawn(recording, &run_dir.dir)?) } else { None };
     let mut orch = Orchestrator {
         protocol: &spec.protocol,
         protocol_hash: info.protocol_hash.clone(),
@@ -81,8 +84,14 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         workers: spec.workers,
         interrupted,
         show_progress,
+        recorder: recorder.as_ref(),
+        next_rec_id: Default::default(),
     };
-    let outcome = orch.run(plan, &mut run_dir)?;
+    let outcome = orch.run(plan, &mut run_dir);
+    if let Some(r) = recorder {
+        r.close().context("writing the Rerun recordings")?;
+    }
+    let outcome = outcome?;
     if !outcome.packages.is_empty() {
         run_dir.set_packages(&outcome.packages)?;
     }

@@ -52,3 +52,8 @@ pub fn python_tool(script: &str, args: &[&str]) -> Output {
     assert!(out.status.success(), "{script} failed: {}", String::from_utf8_lossy(&out.stderr));
     out
 }
+
+/// The pinned `rerun` CLI (pip rerun-sdk of the Rust crate's version), installed on first use.
+pub fn rerun_cli() -> PathBuf {
+    pyenv::ensure_viewer().expect("installing the viewer tools").join("bin").join("rerun")
+}

@@ -1,0 +1,330 @@
+//! Per-episode Rerun recordings (`--rerun off|failures|all`) and videos (`--video ...`),
+//! written on their own thread (videos encoded by a Python process per episode) so that
+//! recording never holds up the episode loop.
+//!
+//! Entity tree of one recording (timelines `sim_step`, the policy steps after the wait steps,
+//! and `replan`, the index of the policy call):
+//!
+//! | entity | what |
+//! |---|---|
+//! | `world/cameras/{cam}` | `Transform3D`: camera pose in the world |
+//! | `world/cameras/{cam}/image` | `Pinhole` (OpenCV axes, RDF) |
+//! | `world/cameras/{cam}/image/rgb`, `.../depth` | `EncodedImage` (upright RGB, JPEG), `DepthImage` (millimetres, `meter` = 1000): the 3D view shows depth as a point cloud |
+//! | `world/keypoints` | `Points3D`: the 8 keypoints (7 arm joints + end effector) |
+//! | `world/keypoints/trajectories` | `LineStrips3D`: each keypoint's path so far |
+//! | `policy/input/{key}` | `Image`: what the policy was fed at each replan |
+//! | `policy/chunk` | `Tensor` `[horizon, 7]`: the action chunk of each replan |
+//! | `actions/executed` | `Scalars` (7 series): the action executed at each step |
+//! | `episode/task` | `TextDocument`: suite, task, init state, instruction |
+//! | `episode/outcome`, `episode/success` | `TextDocument`, `Scalars`: how it ended |
+
+use std::collections::HashMap;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{channel, Receiver, Sender};
+use std::thread::JoinHandle;
+
+use anyhow::{Context, Result};
+use geopredict_envs::messages::{CameraObs, Observation};
+use geopredict_policy::PolicyImage;
+use serde::{Deserialize, Serialize};
+
+/// Which episodes keep their recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum KeepRecordings {
+    Off,
+    /// Episodes that did not succeed (policy or infra failures).
+    Failures,
+    All,
+}
+
+pub const RECORDINGS_DIR: &str = "recordings";
+pub const VIDEOS_DIR: &str = "videos";
+
+/// Video frame rate: LIBERO's control rate (robosuite `control_freq` = 20 Hz), so a video
+/// plays in simulated real time.
+pub const VIDEO_FPS: u32 = 20;
+
+/// What to record and where the encoder runs.
+#[derive(Debug, Clone)]
+pub struct RecordingConfig {
+    pub rerun: KeepRecordings,
+    pub video: KeepRecordings,
+    /// Python with OpenCV (the LIBERO venv) for `envs/python/video_writer.py`.
+    pub python: PathBuf,
+}
+
+impl RecordingConfig {
+    pub fn any(&self) -> bool {
+        self.rerun != KeepRecordings::Off || self.video != KeepRecordings::Off
+    }
+}
+
+fn keeps(keep: KeepRecordings, success: bool) -> bool {
+    match keep {
+        KeepRecordings::Off => false,
+        KeepRecordings::Failures => !success,
+        KeepRecordings::All => true,
+    }
+}
+
+const KEYPOINT_LABELS: [&str; 8] = ["joint1", "joint2", "joint3", "joint4", "joint5", "joint6", "joint7", "eef"];
+
+/// The name shared by one episode's files: `<suite>_task<TT>_init<II>`, unique in a run folder.
+pub fn episode_file_stem(suite: &str, task_index: usize, init_state_index: usize) -> String {
+    format!("{suite}_task{task_index:02}_init{init_state_index:02}")
+}
+
+/// What the recorder thread is told. Episodes are told apart by an id the orchestrator picks.
+pub enum RecorderMsg {
+    /// `stem`: see [`episode_file_stem`].
+    Start { id: u64, stem: String, description: String },
+    /// The observation after `sim_step` policy steps, and the action that led to it.
+    Step { id: u64, sim_step: i64, obs: Box<Observation>, executed: Option<Vec<f32>> },
+    Replan { id: u64, replan: i64, sim_step: i64, chunk: Vec<Vec<f32>>, inputs: Vec<PolicyImage> },
+    Finish { id: u64, outcome: String, success: bool },
+    /// Forget an episode that will be rerun (worker failure).
+    Discard { id: u64 },
+}
+
+pub struct Recorder {
+    tx: Sender<RecorderMsg>,
+    thread: JoinHandle<Result<()>>,
+}
+
+impl Recorder {
+    pub fn spawn(cfg: RecordingConfig, run_dir: &Path) -> Result<Self> {
+        for (keep, dir) in [(cfg.rerun, RECORDINGS_DIR), (cfg.video, VIDEOS_DIR)] {
+            if keep != KeepRecordings::Off {
+                std::fs::create_dir_all(run_dir.join(dir))?;
+            }
+        }
+        let (tx, rx) = channel();
+        let run_dir = run_dir.to_path_buf();
+        let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || record_loop(&cfg, &run_dir, rx))?;
+        Ok(Self { tx, thread })
+    }
+
+    pub fn send(&self, msg: RecorderMsg) {
+        // A dead recorder thread reports its error from `close`.
+        let _ = self.tx.send(msg);
+    }
+
+    /// Waits until every recording is on disk.
+    pub fn close(self) -> Result<()> {
+        drop(self.tx);
+        self.thread.join().map_err(|_| anyhow::anyhow!("the recorder thread panicked"))?
+    }
+}
+
+/// An episode being recorded: its Rerun stream and/or its video encoder.
+struct Open {
+    rrd: Option<Rrd>,
+    video: Option<Video>,
+}
+
+struct Rrd {
+    rec: rerun::RecordingStream,
+    partial: PathBuf,
+    path: PathBuf,
+    trajectories: Vec<Vec<[f32; 3]>>,
+    replan: i64,
+}
+
+/// `video_writer.py` fed raw frames (the cameras side by side) on its stdin.
+struct Video {
+    /// Started with the first frame, when the frame size is known.
+    encoder: Option<(Child, BufWriter<ChildStdin>)>,
+    partial: PathBuf,
+    path: PathBuf,
+    height: usize,
+}
+
+fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>) -> Result<()> {
+    let mut open: HashMap<u64, Open> = HashMap::new();
+    for msg in rx {
+        match msg {
+            RecorderMsg::Start { id, stem, description } => {
+                let rrd = if cfg.rerun == KeepRecordings::Off {
+                    None
+                } else {
+                    // Written under a temporary name; renamed when kept, deleted otherwise.
+                    let path = run_dir.join(RECORDINGS_DIR).join(format!("{stem}.rrd"));
+                    let partial = path.with_extension("rrd.partial");
+                    let rec = rerun::RecordingStreamBuilder::new("geopredict-eval")
+                        .recording_name(stem.as_str())
+                        .save(&partial)
+                        .with_context(|| format!("creating {}", partial.display()))?;
+                    rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description))?;
+                    Some(Rrd { rec, partial, path, trajectories: vec![Vec::new(); 8], replan: 0 })
+                };
+                let video = (cfg.video != KeepRecordings::Off)
+                    .then(|| Video::pending(run_dir.join(VIDEOS_DIR).join(format!("{stem}.mp4"))));
+                open.insert(id, Open { rrd, video });
+            }
+            RecorderMsg::Step { id, sim_step, obs, executed } => {
+                let Some(o) = open.get_mut(&id) else { continue };
+                if let Some(v) = &mut o.video {
+                    v.frame(&cfg.python, &obs)?;
+                }
+                if let Some(o) = &mut o.rrd {
+                    o.rec.set_time_sequence("sim_step", sim_step);
+                    o.rec.set_time_sequence("replan", o.replan);
+                    log_observation(o, &obs)?;
+                    if let Some(a) = executed {
+                        o.rec.log("actions/executed", &rerun::Scalars::new(a.iter().map(|&v| v as f64)))?;
+                    }
+                }
+            }
+            RecorderMsg::Replan { id, replan, sim_step, chunk, inputs } => {
+                if let Some(o) = open.get_mut(&id).and_then(|o| o.rrd.as_mut()) {
+                    o.replan = replan;
+                    o.rec.set_time_sequence("sim_step", sim_step);
+                    o.rec.set_time_sequence("replan", replan);
+                    for img in &inputs {
+                        let image = rerun::Image::from_rgb24(img.rgb.clone(), [img.width as u32, img.height as u32]);
+                        o.rec.log(format!("policy/input/{}", img.key), &image)?;
+                    }
+                    let (h, w) = (chunk.len() as u64, chunk.first().map_or(0, |a| a.len()) as u64);
+                    let flat: Vec<f32> = chunk.into_iter().flatten().collect();
+                    let data = rerun::datatypes::TensorData::new(vec![h, w], rerun::datatypes::TensorBuffer::F32(flat.into()));
+                    o.rec.log("policy/chunk", &rerun::Tensor::new(data).with_dim_names(["step", "action"]))?;
+                }
+            }
+            RecorderMsg::Finish { id, outcome, success } => {
+                if let Some(o) = open.remove(&id) {
+                    if let Some(r) = &o.rrd {
+                        r.rec.log("episode/outcome", &rerun::TextDocument::new(outcome))?;
+                        r.rec.log("episode/success", &rerun::Scalars::new([if success { 1.0 } else { 0.0 }]))?;
+                    }
+                    close(o, keeps(cfg.rerun, success), keeps(cfg.video, success))?;
+                }
+            }
+            RecorderMsg::Discard { id } => {
+                if let Some(o) = open.remove(&id) {
+                    close(o, false, false)?;
+                }
+            }
+        }
+    }
+    // Episodes still open when the run stops (interrupted): not finished, not kept.
+    for (_, o) in open.drain() {
+        close(o, false, false)?;
+    }
+    Ok(())
+}
+
+fn close(o: Open, keep_rrd: bool, keep_video: bool) -> Result<()> {
+    if let Some(r) = o.rrd {
+        r.rec.flush_blocking()?;
+        drop(r.rec);
+        finish_file(&r.partial, &r.path, keep_rrd)?;
+    }
+    if let Some(v) = o.video {
+        v.close(keep_video)?;
+    }
+    Ok(())
+}
+
+/// Renames a finished file into place, or deletes it.
+fn finish_file(partial: &Path, path: &Path, keep: bool) -> Result<()> {
+    if keep {
+        std::fs::rename(partial, path).with_context(|| format!("writing {}", path.display()))
+    } else {
+        let _ = std::fs::remove_file(partial);
+        Ok(())
+    }
+}
+
+impl Video {
+    fn pending(path: PathBuf) -> Self {
+        Video { encoder: None, partial: path.with_extension("partial.mp4"), path, height: 0 }
+    }
+
+    /// Appends one frame: the cameras side by side (all have the protocol's render size).
+    fn frame(&mut self, python: &Path, obs: &Observation) -> Result<()> {
+        let h = obs.cameras.first().map_or(0, |c| c.height);
+        let w: usize = obs.cameras.iter().map(|c| c.width).sum();
+        if self.encoder.is_none() {
+            let script = geopredict_envs::pyenv::project_root().join("envs/python/video_writer.py");
+            let mut child = Command::new(python)
+                .arg(script)
+                .args(["--width", &w.to_string(), "--height", &h.to_string(), "--fps", &VIDEO_FPS.to_string(), "--out"])
+                .arg(&self.partial)
+                .stdin(Stdio::piped())
+                .stdout(Stdio::null())
+                .spawn()
+                .context("starting the video encoder")?;
+            let stdin = BufWriter::new(child.stdin.take().expect("piped"));
+            self.encoder = Some((child, stdin));
+            self.height = h;
+        }
+        anyhow::ensure!(h == self.height, "camera frame height changed mid-episode");
+        let (_, stdin) = self.encoder.as_mut().expect("started above");
+        for r in 0..h {
+            for cam in &obs.cameras {
+                stdin.write_all(&cam.rgb[r * cam.width * 3..(r + 1) * cam.width * 3])?;
+            }
+        }
+        Ok(())
+    }
+
+    fn close(self, keep: bool) -> Result<()> {
+        let Some((mut child, stdin)) = self.encoder else { return Ok(()) };
+        drop(stdin.into_inner().map_err(|e| e.into_error())?); // EOF: the encoder finishes the file
+        let status = child.wait()?;
+        if keep {
+            anyhow::ensure!(status.success(), "the video encoder failed ({status}) on {}", self.path.display());
+        }
+        finish_file(&self.partial, &self.path, keep)
+    }
+}
+
+fn log_observation(o: &mut Rrd, obs: &Observation) -> Result<()> {
+    for cam in &obs.cameras {
+        log_camera(&o.rec, cam)?;
+    }
+    let points: Vec<[f32; 3]> = obs.keypoints.iter().map(|p| p.map(|v| v as f32)).collect();
+    for (trail, p) in o.trajectories.iter_mut().zip(&points) {
+        trail.push(*p);
+    }
+    o.rec.log("world/keypoints", &rerun::Points3D::new(points).with_labels(KEYPOINT_LABELS).with_radii([0.01]))?;
+    o.rec.log("world/keypoints/trajectories", &rerun::LineStrips3D::new(o.trajectories.clone()))?;
+    Ok(())
+}
+
+fn log_camera(rec: &rerun::RecordingStream, cam: &CameraObs) -> Result<()> {
+    let base = format!("world/cameras/{}", cam.name);
+    let t = cam.cam_to_world;
+    let translation = [t[0][3] as f32, t[1][3] as f32, t[2][3] as f32];
+    // rerun's 3x3 matrices are column-major: pass the rotation's columns.
+    let columns: [[f32; 3]; 3] = std::array::from_fn(|c| std::array::from_fn(|r| t[r][c] as f32));
+    rec.log(base.as_str(), &rerun::Transform3D::from_translation_mat3x3(translation, columns))?;
+    let k = cam.intrinsics;
+    let (w, h) = (cam.width as u32, cam.height as u32);
+    let pinhole = rerun::Pinhole::from_focal_length_and_resolution([k[0][0] as f32, k[1][1] as f32], [w as f32, h as f32])
+        .with_principal_point([k[0][2] as f32, k[1][2] as f32])
+        .with_camera_xyz(rerun::components::ViewCoordinates::RDF);
+    rec.log(format!("{base}/image"), &pinhole)?;
+    rec.log(format!("{base}/image/rgb"), &rerun::EncodedImage::from_file_contents(jpeg(&cam.rgb, w, h)?))?;
+    // Millimetres in u16 (up to 65 m): a quarter of f32 metres' size before compression, and
+    // the viewer converts with `meter`.
+    let depth_mm: Vec<u8> =
+        cam.depth_m.iter().flat_map(|d| ((d * 1000.0).round().clamp(0.0, u16::MAX as f32) as u16).to_le_bytes()).collect();
+    let depth = rerun::DepthImage::from_data_type_and_bytes(depth_mm, [w, h], rerun::ChannelDatatype::U16).with_meter(1000.0);
+    rec.log(format!("{base}/image/depth"), &depth)?;
+    Ok(())
+}
+
+/// Quality of the camera frames in recordings: visually lossless, ~10x smaller than raw.
+const JPEG_QUALITY: u8 = 90;
+
+fn jpeg(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY)
+        .encode(rgb, w, h, image::ExtendedColorType::Rgb8)
+        .context("encoding a camera frame as JPEG")?;
+    Ok(out)
+}

@@ -1,0 +1,94 @@
+//! Rerun recordings of real episodes, read back by the pinned rerun CLI.
+
+mod common;
+
+use std::process::Command;
+
+use common::{eval_ok, python_tool, records, rerun_cli};
+
+const ARGS: [&str; 10] = ["--suite", "libero-spatial", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10"];
+
+fn rerun(args: &[&str]) -> String {
+    let out = Command::new(rerun_cli()).args(args).output().expect("running rerun");
+    assert!(out.status.success(), "rerun {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn rerun_all_writes_an_rrd_the_viewer_reads_with_every_stream() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut args = ARGS.to_vec();
+    args.extend(["--rerun", "all", "--out", out.to_str().unwrap()]);
+    eval_ok(&args);
+    let rrd = out.join("recordings/libero-spatial_task00_init00.rrd");
+    assert!(rrd.exists(), "recording written");
+    let files: Vec<_> = std::fs::read_dir(out.join("recordings")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(files.len(), 1, "no partial files left: {files:?}");
+
+    rerun(&["rrd", "verify", rrd.to_str().unwrap()]);
+    // `-v`: one line per chunk naming its columns as `/entity@Archetype:field`.
+    let printed = rerun(&["rrd", "print", "-v", rrd.to_str().unwrap()]);
+    for (entity, component) in [
+        ("/world/cameras/agentview", "Transform3D"),
+        ("/world/cameras/agentview/image", "Pinhole"),
+        ("/world/cameras/agentview/image/rgb", "EncodedImage"),
+        ("/world/cameras/agentview/image/depth", "DepthImage"),
+        ("/world/cameras/robot0_eye_in_hand/image/depth", "DepthImage"),
+        ("/world/keypoints", "Points3D"),
+        ("/world/keypoints/trajectories", "LineStrips3D"),
+        ("/policy/input/base_0_rgb", "Image"),
+        ("/policy/chunk", "Tensor"),
+        ("/actions/executed", "Scalars"),
+        ("/episode/task", "TextDocument"),
+        ("/episode/outcome", "TextDocument"),
+        ("/episode/success", "Scalars"),
+    ] {
+        let column = format!("{entity}@{component}:");
+        assert!(printed.contains(&column), "{column} in the recording:\n{}", &printed[..printed.len().min(4000)]);
+    }
+    // `-vv`: chunk headers, with the time columns each chunk is indexed by.
+    let headers = rerun(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
+    for timeline in ["sim_step", "replan"] {
+        assert!(headers.contains(&format!("index_name: {timeline}")), "timeline {timeline}");
+    }
+    assert_eq!(records(&out)[0]["success"], false);
+}
+
+#[test]
+fn rerun_failures_keeps_failed_episodes_only() {
+    let tmp = tempfile::tempdir().unwrap();
+    let goal = tmp.path().join("goal.npy");
+    python_tool("make_goal_state.py", &["--benchmark", "libero_spatial", "--task", "0", "--out", goal.to_str().unwrap()]);
+    let solved = tmp.path().join("solved");
+    let mut args = ARGS.to_vec();
+    args.extend(["--rerun", "failures", "--init-states", goal.to_str().unwrap(), "--out", solved.to_str().unwrap()]);
+    eval_ok(&args);
+    assert_eq!(records(&solved)[0]["success"], true);
+    assert_eq!(std::fs::read_dir(solved.join("recordings")).unwrap().count(), 0, "a success leaves nothing behind");
+
+    // The same task from its own init state fails with the zero policy: kept, by default.
+    let failed = tmp.path().join("failed");
+    let mut args = ARGS.to_vec();
+    args.extend(["--out", failed.to_str().unwrap()]);
+    eval_ok(&args);
+    assert_eq!(records(&failed)[0]["success"], false);
+    assert!(failed.join("recordings/libero-spatial_task00_init00.rrd").exists());
+}
+
+#[test]
+fn video_all_writes_an_mp4_with_one_frame_per_step() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut args = ARGS.to_vec();
+    args.extend(["--rerun", "off", "--video", "all", "--out", out.to_str().unwrap()]);
+    eval_ok(&args);
+    assert!(!out.join("recordings").exists(), "--rerun off records nothing");
+    let mp4 = out.join("videos/libero-spatial_task00_init00.mp4");
+    let probe = python_tool("probe_video.py", &[mp4.to_str().unwrap()]);
+    let info: serde_json::Value = serde_json::from_slice(probe.stdout.trim_ascii()).unwrap();
+    // The observation after the wait steps, then one per policy step; both cameras side by side.
+    assert_eq!(info["frames"], 11, "{info}");
+    assert_eq!((info["width"].as_u64(), info["height"].as_u64()), (Some(512), Some(256)), "{info}");
+    assert_eq!(info["fps"], 20.0);
+}
