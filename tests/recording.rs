@@ -92,3 +92,23 @@ fn video_all_writes_an_mp4_with_one_frame_per_step() {
     assert_eq!((info["width"].as_u64(), info["height"].as_u64()), (Some(512), Some(256)), "{info}");
     assert_eq!(info["fps"], 20.0);
 }
+
+#[test]
+fn predictions_are_logged_beside_the_truth() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero-predicting", "--rerun", "all", "--out", out.to_str().unwrap()]);
+    eval_ok(&args);
+    let rrd = out.join("recordings/libero-spatial_task00_init00.rrd");
+    rerun(&["rrd", "verify", rrd.to_str().unwrap()]);
+    let printed = rerun(&["rrd", "print", "-v", rrd.to_str().unwrap()]);
+    for column in [
+        "/world/predictions/tracks@LineStrips3D:",
+        "/world/cameras/agentview/image/predicted_depth@DepthImage:",
+        "/world/cameras/robot0_eye_in_hand/image/predicted_depth@DepthImage:",
+        "/predictions/depth_error/agentview@Image:",
+    ] {
+        assert!(printed.contains(column), "{column} in the recording");
+    }
+}

@@ -67,7 +67,8 @@ pub struct RunArgs {
     /// Env worker processes (each ~2 GB RAM and ~1.3 cores while rendering).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
-    /// Policy: `zero` (holds still, gripper open) or `pi0` (needs --checkpoint).
+    /// Policy: `zero` (holds still, gripper open), `zero-predicting` (zero plus stand-in track
+    /// and depth predictions, to check recordings' prediction views), or `pi0` (needs --checkpoint).
     #[arg(long, default_value = "zero")]
     pub policy: String,
     /// Checkpoint directory for `--policy pi0` (config.json, *.safetensors, norm_stats.json).
@@ -150,7 +151,7 @@ pub struct RunSpec {
     pub out: PathBuf,
 }
 
-pub const POLICIES: [&str; 2] = ["zero", "pi0"];
+pub const POLICIES: [&str; 3] = ["zero", "zero-predicting", "pi0"];
 
 impl RunArgs {
     pub fn lower(&self) -> Result<RunSpec> {
@@ -305,7 +306,7 @@ mod tests {
     fn unknown_suite_protocol_policy_are_refused() {
         assert!(args(&["--suite", "libero-100"]).unwrap_err().to_string().contains("valid: libero-spatial"));
         assert!(args(&["--suite", "libero-goal", "--protocol", "x"]).unwrap_err().to_string().contains("valid: openpi"));
-        assert!(args(&["--suite", "libero-goal", "--policy", "random"]).unwrap_err().to_string().contains("valid: zero, pi0"));
+        assert!(args(&["--suite", "libero-goal", "--policy", "random"]).unwrap_err().to_string().contains("valid: zero, zero-predicting, pi0"));
         assert!(args(&["--suite", "libero-goal", "--policy", "pi0"]).unwrap_err().to_string().contains("--checkpoint"));
     }
 

@@ -315,6 +315,7 @@ impl Orchestrator<'_> {
                     sim_step: ep.steps as i64,
                     chunk: output.actions.clone(),
                     inputs: batch[k].images.clone(),
+                    predictions: output.predictions.map(Box::new),
                 });
             }
             ep.replans += 1;

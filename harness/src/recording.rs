@@ -14,6 +14,9 @@
 //! | `world/keypoints/trajectories` | `LineStrips3D`: each keypoint's path so far |
 //! | `policy/input/{key}` | `Image`: what the policy was fed at each replan |
 //! | `policy/chunk` | `Tensor` `[horizon, 7]`: the action chunk of each replan |
+//! | `world/predictions/tracks` | `LineStrips3D`: the policy's predicted future track of each keypoint (GeoPredict) |
+//! | `world/cameras/{cam}/image/predicted_depth` | `DepthImage`: the policy's predicted depth, beside the real one |
+//! | `predictions/depth_error/{cam}` | `Image` (f32 metres): per-pixel absolute error of the predicted depth |
 //! | `actions/executed` | `Scalars` (7 series): the action executed at each step |
 //! | `episode/task` | `TextDocument`: suite, task, init state, instruction |
 //! | `episode/outcome`, `episode/success` | `TextDocument`, `Scalars`: how it ended |
@@ -27,7 +30,7 @@ use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
 use geopredict_envs::messages::{CameraObs, Observation};
-use geopredict_policy::PolicyImage;
+use geopredict_policy::{PolicyImage, PredictedDepth, Predictions};
 use serde::{Deserialize, Serialize};
 
 /// Which episodes keep their recording.
@@ -83,7 +86,7 @@ pub enum RecorderMsg {
     Start { id: u64, stem: String, description: String },
     /// The observation after `sim_step` policy steps, and the action that led to it.
     Step { id: u64, sim_step: i64, obs: Box<Observation>, executed: Option<Vec<f32>> },
-    Replan { id: u64, replan: i64, sim_step: i64, chunk: Vec<Vec<f32>>, inputs: Vec<PolicyImage> },
+    Replan { id: u64, replan: i64, sim_step: i64, chunk: Vec<Vec<f32>>, inputs: Vec<PolicyImage>, predictions: Option<Box<Predictions>> },
     Finish { id: u64, outcome: String, success: bool },
     /// Forget an episode that will be rerun (worker failure).
     Discard { id: u64 },
@@ -131,6 +134,8 @@ struct Rrd {
     path: PathBuf,
     trajectories: Vec<Vec<[f32; 3]>>,
     replan: i64,
+    /// The latest real depth per camera, to score predicted depth against.
+    last_depth: HashMap<String, Vec<f32>>,
 }
 
 /// `video_writer.py` fed raw frames (the cameras side by side) on its stdin.
@@ -158,7 +163,7 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                         .save(&partial)
                         .with_context(|| format!("creating {}", partial.display()))?;
                     rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description))?;
-                    Some(Rrd { rec, partial, path, trajectories: vec![Vec::new(); 8], replan: 0 })
+                    Some(Rrd { rec, partial, path, trajectories: vec![Vec::new(); 8], replan: 0, last_depth: HashMap::new() })
                 };
                 let video = (cfg.video != KeepRecordings::Off)
                     .then(|| Video::pending(run_dir.join(VIDEOS_DIR).join(format!("{stem}.mp4"))));
@@ -178,7 +183,7 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                     }
                 }
             }
-            RecorderMsg::Replan { id, replan, sim_step, chunk, inputs } => {
+            RecorderMsg::Replan { id, replan, sim_step, chunk, inputs, predictions } => {
                 if let Some(o) = open.get_mut(&id).and_then(|o| o.rrd.as_mut()) {
                     o.replan = replan;
                     o.rec.set_time_sequence("sim_step", sim_step);
@@ -191,6 +196,9 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                     let flat: Vec<f32> = chunk.into_iter().flatten().collect();
                     let data = rerun::datatypes::TensorData::new(vec![h, w], rerun::datatypes::TensorBuffer::F32(flat.into()));
                     o.rec.log("policy/chunk", &rerun::Tensor::new(data).with_dim_names(["step", "action"]))?;
+                    if let Some(p) = predictions {
+                        log_predictions(o, &p)?;
+                    }
                 }
             }
             RecorderMsg::Finish { id, outcome, success } => {
@@ -285,6 +293,7 @@ impl Video {
 fn log_observation(o: &mut Rrd, obs: &Observation) -> Result<()> {
     for cam in &obs.cameras {
         log_camera(&o.rec, cam)?;
+        o.last_depth.insert(cam.name.clone(), cam.depth_m.clone());
     }
     let points: Vec<[f32; 3]> = obs.keypoints.iter().map(|p| p.map(|v| v as f32)).collect();
     for (trail, p) in o.trajectories.iter_mut().zip(&points) {
@@ -293,6 +302,36 @@ fn log_observation(o: &mut Rrd, obs: &Observation) -> Result<()> {
     o.rec.log("world/keypoints", &rerun::Points3D::new(points).with_labels(KEYPOINT_LABELS).with_radii([0.01]))?;
     o.rec.log("world/keypoints/trajectories", &rerun::LineStrips3D::new(o.trajectories.clone()))?;
     Ok(())
+}
+
+fn log_predictions(o: &Rrd, p: &Predictions) -> Result<()> {
+    if !p.tracks.is_empty() {
+        let labels = KEYPOINT_LABELS.iter().take(p.tracks.len()).copied();
+        o.rec.log("world/predictions/tracks", &rerun::LineStrips3D::new(p.tracks.clone()).with_labels(labels))?;
+    }
+    for d in &p.depth {
+        let (w, h) = (d.width as u32, d.height as u32);
+        o.rec.log(format!("world/cameras/{}/image/predicted_depth", d.camera), &depth_image(&d.depth_m, w, h))?;
+        if let Some(err) = depth_error(d, o.last_depth.get(&d.camera)) {
+            let bytes: Vec<u8> = err.iter().flat_map(|e| e.to_le_bytes()).collect();
+            let image = rerun::Image::from_color_model_and_bytes(bytes, [w, h], rerun::ColorModel::L, rerun::ChannelDatatype::F32);
+            o.rec.log(format!("predictions/depth_error/{}", d.camera), &image)?;
+        }
+    }
+    Ok(())
+}
+
+/// |predicted - real| per pixel, when the real depth of that camera has the predicted size.
+fn depth_error(pred: &PredictedDepth, real: Option<&Vec<f32>>) -> Option<Vec<f32>> {
+    let real = real.filter(|r| r.len() == pred.depth_m.len())?;
+    Some(pred.depth_m.iter().zip(real).map(|(p, r)| (p - r).abs()).collect())
+}
+
+/// Metric depth as a `DepthImage` of u16 millimetres (up to 65 m; `meter` = 1000): a quarter
+/// of f32 metres' size before compression.
+fn depth_image(depth_m: &[f32], w: u32, h: u32) -> rerun::DepthImage {
+    let mm: Vec<u8> = depth_m.iter().flat_map(|d| ((d * 1000.0).round().clamp(0.0, u16::MAX as f32) as u16).to_le_bytes()).collect();
+    rerun::DepthImage::from_data_type_and_bytes(mm, [w, h], rerun::ChannelDatatype::U16).with_meter(1000.0)
 }
 
 fn log_camera(rec: &rerun::RecordingStream, cam: &CameraObs) -> Result<()> {
@@ -309,12 +348,7 @@ fn log_camera(rec: &rerun::RecordingStream, cam: &CameraObs) -> Result<()> {
         .with_camera_xyz(rerun::components::ViewCoordinates::RDF);
     rec.log(format!("{base}/image"), &pinhole)?;
     rec.log(format!("{base}/image/rgb"), &rerun::EncodedImage::from_file_contents(jpeg(&cam.rgb, w, h)?))?;
-    // Millimetres in u16 (up to 65 m): a quarter of f32 metres' size before compression, and
-    // the viewer converts with `meter`.
-    let depth_mm: Vec<u8> =
-        cam.depth_m.iter().flat_map(|d| ((d * 1000.0).round().clamp(0.0, u16::MAX as f32) as u16).to_le_bytes()).collect();
-    let depth = rerun::DepthImage::from_data_type_and_bytes(depth_mm, [w, h], rerun::ChannelDatatype::U16).with_meter(1000.0);
-    rec.log(format!("{base}/image/depth"), &depth)?;
+    rec.log(format!("{base}/image/depth"), &depth_image(&cam.depth_m, w, h))?;
     Ok(())
 }
 

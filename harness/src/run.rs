@@ -26,6 +26,7 @@ pub struct Evaluation {
 pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
     match spec.policy.as_str() {
         "zero" => Ok(Box::new(ZeroPolicy::new(ZERO_POLICY_HORIZON))),
+        "zero-predicting" => Ok(Box::new(ZeroPolicy::predicting(ZERO_POLICY_HORIZON))),
         "pi0" => {
             let dir = spec.checkpoint.as_ref().context("--policy pi0 needs --checkpoint DIR")?;
             let policy = Pi0Policy::load_with_tokenizer(dir, spec.tokenizer.as_deref())

@@ -2,7 +2,7 @@
 //! images (orientation, resize-with-pad) and the state vector. Defined once, here.
 
 use geopredict_envs::messages::{CameraObs, Observation};
-use geopredict_policy::{PolicyImage, PolicyObservation};
+use geopredict_policy::{CameraGeometry, PolicyImage, PolicyObservation};
 
 use crate::protocol::{ImageTransform, Protocol, StateLayout};
 
@@ -18,7 +18,19 @@ pub fn policy_observation(p: &Protocol, obs: &Observation, prompt: &str, noise_s
             Some(PolicyImage { key: key.clone(), height: h, width: w, rgb })
         })
         .collect();
-    PolicyObservation { images, state: state(p.state, obs), prompt: prompt.to_string(), noise_seed }
+    let cameras = obs
+        .cameras
+        .iter()
+        .map(|c| CameraGeometry {
+            name: c.name.clone(),
+            height: c.height,
+            width: c.width,
+            intrinsics: c.intrinsics.map(|r| r.map(|v| v as f32)),
+            cam_to_world: c.cam_to_world.map(|r| r.map(|v| v as f32)),
+        })
+        .collect();
+    let keypoints = obs.keypoints.iter().map(|k| k.map(|v| v as f32)).collect();
+    PolicyObservation { images, state: state(p.state, obs), prompt: prompt.to_string(), keypoints, cameras, noise_seed }
 }
 
 /// Applies the image transform to an upright camera image. Protocols name transforms of the

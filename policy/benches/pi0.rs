@@ -33,6 +33,8 @@ fn obs(seed: u64) -> PolicyObservation {
         // A LIBERO-long instruction: with the small fixture vocabulary most of it falls back
         // to byte tokens, so the prompt fills the 48 text tokens as a real one would.
         prompt: "put both the alphabet soup and the tomato sauce in the basket".into(),
+        keypoints: vec![[0.0; 3]; 8],
+        cameras: vec![],
         noise_seed: seed,
     }
 }

@@ -42,9 +42,23 @@ pub struct PolicyObservation {
     pub state: Vec<f32>,
     /// The task instruction.
     pub prompt: String,
+    /// The 8 keypoints (7 arm joints + end effector) in world metres, now.
+    pub keypoints: Vec<[f32; 3]>,
+    /// Geometry of the env cameras, for policies that predict what a camera will see.
+    pub cameras: Vec<CameraGeometry>,
     /// Seed for this request's sampling noise. The harness derives it from (episode, replan
     /// index), so results do not depend on worker count, batching or request order.
     pub noise_seed: u64,
+}
+
+/// One env camera: name, image size, intrinsics and pose (OpenCV axes: x right, y down, z forward).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraGeometry {
+    pub name: String,
+    pub height: usize,
+    pub width: usize,
+    pub intrinsics: [[f32; 3]; 3],
+    pub cam_to_world: [[f32; 4]; 4],
 }
 
 /// What a policy returns for one observation.

@@ -214,6 +214,8 @@ mod tests {
             images: vec![img("base_0_rgb", 0), img("left_wrist_0_rgb", 5)],
             state: (0..8).map(|i| i as f32 * 0.1 - seed as f32 * 0.05).collect(),
             prompt: prompt.into(),
+            keypoints: vec![[0.0; 3]; 8],
+            cameras: vec![],
             noise_seed: seed,
         }
     }
