@@ -112,3 +112,30 @@ fn predictions_are_logged_beside_the_truth() {
         assert!(printed.contains(column), "{column} in the recording");
     }
 }
+
+#[test]
+fn rerun_connect_streams_to_a_running_viewer_instead_of_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let received = tmp.path().join("received.rrd");
+    // A headless rerun that saves what it receives stands in for the viewer.
+    let port = 20000 + std::process::id() % 20000;
+    let mut viewer = Command::new(rerun_cli())
+        .args(["--port", &port.to_string(), "--save", received.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    let out = tmp.path().join("run");
+    let url = format!("rerun+http://127.0.0.1:{port}/proxy");
+    let mut args = ARGS.to_vec();
+    args.extend(["--rerun-connect", &url, "--out", out.to_str().unwrap()]);
+    let result = std::panic::catch_unwind(|| eval_ok(&args));
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    viewer.kill().unwrap();
+    viewer.wait().unwrap();
+    result.unwrap();
+    assert!(!out.join("recordings").exists(), "streamed, not written");
+    let printed = rerun(&["rrd", "print", "-v", received.to_str().unwrap()]);
+    assert!(printed.contains("/world/cameras/agentview/image/depth@DepthImage:"), "the viewer received the episode");
+}

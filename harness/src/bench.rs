@@ -150,6 +150,7 @@ fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> R
         init_states: None,
         stack: args.stack,
         rerun: crate::recording::KeepRecordings::Off,
+        rerun_connect: None,
         video: crate::recording::KeepRecordings::Off,
         out: Some(PathBuf::from(out)),
     };

@@ -100,6 +100,11 @@ pub struct RunArgs {
     /// not succeed) or `all`. Open one with `rerun FILE.rrd` (pip rerun-sdk==0.36.3).
     #[arg(long, value_enum, default_value = "failures")]
     pub rerun: KeepRecordings,
+    /// Stream recordings to a running viewer instead of writing .rrd files, e.g.
+    /// `rerun+http://127.0.0.1:9876/proxy` (start one with `rerun`); every recorded episode is
+    /// streamed (whether it fails is not known while it runs).
+    #[arg(long, value_name = "URL")]
+    pub rerun_connect: Option<String>,
     /// mp4 per episode in <out>/videos/ (cameras side by side, 20 fps): `off`, `failures`, `all`.
     #[arg(long, value_enum, default_value = "off")]
     pub video: KeepRecordings,
@@ -147,6 +152,7 @@ pub struct RunSpec {
     pub init_states: Option<PathBuf>,
     pub stack: Stack,
     pub rerun: KeepRecordings,
+    pub rerun_connect: Option<String>,
     pub video: KeepRecordings,
     pub out: PathBuf,
 }
@@ -210,7 +216,8 @@ impl RunArgs {
             protocol,
             init_states: self.init_states.clone(),
             stack: self.stack,
-            rerun: self.rerun,
+            rerun: if self.rerun_connect.is_some() && self.rerun == KeepRecordings::Failures { KeepRecordings::All } else { self.rerun },
+            rerun_connect: self.rerun_connect.clone(),
             video: self.video,
             out,
         })

@@ -57,6 +57,8 @@ pub struct RecordingConfig {
     pub video: KeepRecordings,
     /// Python with OpenCV (the LIBERO venv) for `envs/python/video_writer.py`.
     pub python: PathBuf,
+    /// Stream every recorded episode to this viewer (gRPC URL) instead of writing .rrd files.
+    pub connect: Option<String>,
 }
 
 impl RecordingConfig {
@@ -99,8 +101,9 @@ pub struct Recorder {
 
 impl Recorder {
     pub fn spawn(cfg: RecordingConfig, run_dir: &Path) -> Result<Self> {
-        for (keep, dir) in [(cfg.rerun, RECORDINGS_DIR), (cfg.video, VIDEOS_DIR)] {
-            if keep != KeepRecordings::Off {
+        let files = [(cfg.connect.is_none() && cfg.rerun != KeepRecordings::Off, RECORDINGS_DIR), (cfg.video != KeepRecordings::Off, VIDEOS_DIR)];
+        for (writes, dir) in files {
+            if writes {
                 std::fs::create_dir_all(run_dir.join(dir))?;
             }
         }
@@ -130,8 +133,8 @@ struct Open {
 
 struct Rrd {
     rec: rerun::RecordingStream,
-    partial: PathBuf,
-    path: PathBuf,
+    /// `(partial, final)` file paths; `None` when streaming to a viewer.
+    files: Option<(PathBuf, PathBuf)>,
     trajectories: Vec<Vec<[f32; 3]>>,
     replan: i64,
     /// The latest real depth per camera, to score predicted depth against.
@@ -155,15 +158,22 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                 let rrd = if cfg.rerun == KeepRecordings::Off {
                     None
                 } else {
-                    // Written under a temporary name; renamed when kept, deleted otherwise.
-                    let path = run_dir.join(RECORDINGS_DIR).join(format!("{stem}.rrd"));
-                    let partial = path.with_extension("rrd.partial");
-                    let rec = rerun::RecordingStreamBuilder::new("geopredict-eval")
-                        .recording_name(stem.as_str())
-                        .save(&partial)
-                        .with_context(|| format!("creating {}", partial.display()))?;
+                    let builder = rerun::RecordingStreamBuilder::new("geopredict-eval").recording_name(stem.as_str());
+                    let (rec, files) = match &cfg.connect {
+                        Some(url) => {
+                            let rec = builder.connect_grpc_opts(url.clone()).with_context(|| format!("connecting to the viewer at {url}"))?;
+                            (rec, None)
+                        }
+                        None => {
+                            // Written under a temporary name; renamed when kept, deleted otherwise.
+                            let path = run_dir.join(RECORDINGS_DIR).join(format!("{stem}.rrd"));
+                            let partial = path.with_extension("rrd.partial");
+                            let rec = builder.save(&partial).with_context(|| format!("creating {}", partial.display()))?;
+                            (rec, Some((partial, path)))
+                        }
+                    };
                     rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description))?;
-                    Some(Rrd { rec, partial, path, trajectories: vec![Vec::new(); 8], replan: 0, last_depth: HashMap::new() })
+                    Some(Rrd { rec, files, trajectories: vec![Vec::new(); 8], replan: 0, last_depth: HashMap::new() })
                 };
                 let video = (cfg.video != KeepRecordings::Off)
                     .then(|| Video::pending(run_dir.join(VIDEOS_DIR).join(format!("{stem}.mp4"))));
@@ -228,7 +238,9 @@ fn close(o: Open, keep_rrd: bool, keep_video: bool) -> Result<()> {
     if let Some(r) = o.rrd {
         r.rec.flush_blocking()?;
         drop(r.rec);
-        finish_file(&r.partial, &r.path, keep_rrd)?;
+        if let Some((partial, path)) = &r.files {
+            finish_file(partial, path, keep_rrd)?;
+        }
     }
     if let Some(v) = o.video {
         v.close(keep_video)?;

@@ -74,7 +74,7 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
     // Refuse a folder of another protocol before installing or spawning anything.
     let mut run_dir = RunDir::open(&spec.out, &info)?;
     let python = pyenv::ensure(spec.stack).context("preparing the Python environment")?;
-    let recording = RecordingConfig { rerun: spec.rerun, video: spec.video, python: python.python() };
+    let recording = RecordingConfig { rerun: spec.rerun, video: spec.video, python: python.python(), connect: spec.rerun_connect.clone() };
     let recorder = if recording.any() { Some(Recorder::spawn(recording, &run_dir.dir)?) } else { None };
     let mut orch = Orchestrator {
         protocol: &spec.protocol,
