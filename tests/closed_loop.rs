@@ -99,3 +99,57 @@ fn the_same_episodes_give_identical_records_whatever_the_worker_count() {
     // The fingerprint is a real trajectory end, not a default.
     assert_ne!(ra[0]["final_eef_pos"], ra[1]["final_eef_pos"]);
 }
+
+/// Pids of the running `geopredict-eval worker` processes whose parent is `parent`.
+fn worker_pids(parent: u32) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        // stat: "pid (comm) state ppid ..."; comm may hold spaces, so split after the ')'.
+        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+        if ppid == Some(parent) && cmdline.split(|&b| b == 0).any(|a| a == b"worker") {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+#[test]
+fn a_worker_killed_mid_episode_is_replaced_and_the_episode_rerun() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let args = ["--suite", "libero-spatial", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "20"];
+    let mut child = std::process::Command::new(common::bin())
+        .args(args)
+        .arg("--out")
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the worker, let it start Python and begin building the env, then kill it.
+    let t0 = std::time::Instant::now();
+    let victim = loop {
+        if let Some(&pid) = worker_pids(child.id()).first() {
+            break pid;
+        }
+        assert!(t0.elapsed().as_secs() < 60, "no worker appeared");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    std::thread::sleep(std::time::Duration::from_secs(4));
+    // SAFETY: plain kill(2) of a process this test saw as our child's worker.
+    assert_eq!(unsafe { libc::kill(victim, libc::SIGKILL) }, 0);
+    let status = child.wait().unwrap();
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{stderr}");
+    assert!(stderr.contains("worker failure"), "the failure is reported: {stderr}");
+    let recs = records(&out);
+    assert_eq!(recs.len(), 1);
+    // Rerun from scratch in a fresh worker: a normal episode that remembers the retry.
+    assert_eq!(recs[0]["infra_retries"], 1);
+    assert_eq!(recs[0]["failure_kind"], "policy");
+    assert_eq!(recs[0]["steps"], 20);
+}

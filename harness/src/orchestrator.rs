@@ -363,13 +363,19 @@ impl Orchestrator<'_> {
         ep: Running,
         message: &str,
     ) -> Result<()> {
-        bar.println(format!(
+        let line = format!(
             "worker failure on {} task {} init state {}: {}",
             ep.plan.env.benchmark,
             ep.plan.env.task_index,
             ep.plan.init_state_index,
             message.lines().last().unwrap_or(message)
-        ));
+        );
+        // A hidden bar (stderr not a terminal: logs, CI) would swallow println.
+        if bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            bar.println(line);
+        }
         if ep.infra_retries < MAX_INFRA_RETRIES {
             if let Some(r) = self.recorder {
                 r.send(RecorderMsg::Discard { id: ep.rec_id });
