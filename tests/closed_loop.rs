@@ -153,3 +153,24 @@ fn a_worker_killed_mid_episode_is_replaced_and_the_episode_rerun() {
     assert_eq!(recs[0]["failure_kind"], "policy");
     assert_eq!(recs[0]["steps"], 20);
 }
+
+#[test]
+fn lerobot_and_libero_official_protocols_run_closed_loop_with_their_own_seeds() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (protocol, trials, seeds) in [("lerobot", "2", vec![1000, 1001]), ("libero-official", "1", vec![10000])] {
+        let out = tmp.path().join(protocol);
+        let args = ["--suite", "libero-goal", "--tasks", "1", "--trials", trials, "--workers", "1", "--max-steps", "3"];
+        let mut args = args.to_vec();
+        args.extend(["--rerun", "off", "--protocol", protocol, "--out", out.to_str().unwrap()]);
+        eval_ok(&args);
+        let mut recs = records(&out);
+        recs.sort_by_key(|r| r["init_state_index"].as_u64());
+        let got: Vec<u64> = recs.iter().map(|r| r["seed"].as_u64().unwrap()).collect();
+        assert_eq!(got, seeds, "{protocol} seeds");
+        for r in &recs {
+            assert_eq!(r["protocol"], protocol);
+            assert_eq!(r["steps"], 3);
+            assert_eq!(r["failure_kind"], "policy");
+        }
+    }
+}
