@@ -16,6 +16,7 @@ pub mod masks;
 pub mod pi0;
 mod policy;
 pub mod preprocess;
+pub mod rasterizer;
 pub mod siglip;
 pub mod tokenizer;
 mod zero;

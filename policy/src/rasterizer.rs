@@ -1,0 +1,334 @@
+//! Depth rasterizer for 3D Gaussians (GeoPredict's predictive depth head), forward pass: the
+//! 3DGS rule as gsplat implements it, with the constants stated in issue 4 so that there is
+//! one answer.
+//!
+//! Per Gaussian: camera-space centre `t = W mu + b` (skipped when `t_z <= 0.01`);
+//! `Sigma = R S S^T R^T`; screen covariance `Sigma' = J W Sigma W^T J^T + 0.3 I` with the
+//! Jacobian `J` of the pinhole at `t`; centre `(fx t_x/t_z + cx, fy t_y/t_z + cy)`. Per pixel
+//! `(r, c)`, evaluated at `(c + 0.5, r + 0.5)`: `alpha_i = min(0.99, o_i exp(-q/2))` with
+//! `q = d^T Sigma'^-1 d`; contributions with `alpha_i < 1/255` are skipped; Gaussians are
+//! composited front to back by `t_z`, and a pixel stops before the contribution that would
+//! bring its transmittance `T (1 - alpha_i)` below 1e-4. Output: `D = sum T_i alpha_i t_z,i`
+//! and `A = sum T_i alpha_i`.
+//!
+//! Speed: Gaussians are binned into 16x16-pixel tiles by a radius outside which `alpha`
+//! is provably below 1/255 (`q >= |d|^2 / lambda_max(Sigma')`), so the cull never changes a
+//! result; tiles render in parallel.
+
+use rayon::prelude::*;
+
+/// Gaussians in world coordinates (metres).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Gaussians {
+    pub means: Vec<[f32; 3]>,
+    /// Rotations as quaternions (w, x, y, z); normalised here.
+    pub quats: Vec<[f32; 4]>,
+    /// Standard deviations along the rotated axes (positive).
+    pub scales: Vec<[f32; 3]>,
+    /// In (0, 1).
+    pub opacities: Vec<f32>,
+}
+
+impl Gaussians {
+    pub fn len(&self) -> usize {
+        self.means.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.means.is_empty()
+    }
+
+    /// Checks that every array has one entry per Gaussian.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let n = self.means.len();
+        anyhow::ensure!(
+            self.quats.len() == n && self.scales.len() == n && self.opacities.len() == n,
+            "Gaussian arrays disagree: {n} means, {} quats, {} scales, {} opacities",
+            self.quats.len(),
+            self.scales.len(),
+            self.opacities.len()
+        );
+        Ok(())
+    }
+}
+
+/// A pinhole camera in OpenCV axes (x right, y down, z forward).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Camera {
+    pub intrinsics: [[f32; 3]; 3],
+    pub world_to_cam: [[f32; 4]; 4],
+    pub height: usize,
+    pub width: usize,
+}
+
+/// Row-major `[height, width]` images.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthRender {
+    pub depth: Vec<f32>,
+    pub alpha: Vec<f32>,
+}
+
+pub const NEAR: f32 = 0.01;
+pub const COV_BLUR: f32 = 0.3;
+pub const MAX_ALPHA: f32 = 0.99;
+pub const MIN_ALPHA: f32 = 1.0 / 255.0;
+pub const MIN_TRANSMITTANCE: f32 = 1e-4;
+const TILE: usize = 16;
+
+/// One Gaussian on screen.
+#[derive(Debug, Clone, Copy)]
+pub struct Splat {
+    /// Index into the input Gaussians.
+    pub index: usize,
+    pub depth: f32,
+    pub center: [f32; 2],
+    /// Inverse of the screen covariance: (a, b, c) of `[[a, b], [b, c]]`.
+    pub conic: [f32; 3],
+    pub opacity: f32,
+    /// Pixels farther than this from the centre get `alpha < 1/255`.
+    pub radius: f32,
+}
+
+/// Rotation matrix of a (w, x, y, z) quaternion, normalised first.
+pub fn quat_to_mat(q: [f32; 4]) -> [[f32; 3]; 3] {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    let [w, x, y, z] = q.map(|v| v / n);
+    [
+        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+        [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+    ]
+}
+
+/// Projects Gaussian `i`; `None` when it is behind the near plane or can never reach 1/255.
+pub fn project(g: &Gaussians, i: usize, cam: &Camera) -> Option<Splat> {
+    let w = &cam.world_to_cam;
+    let mu = g.means[i];
+    let t: [f32; 3] = std::array::from_fn(|r| w[r][0] * mu[0] + w[r][1] * mu[1] + w[r][2] * mu[2] + w[r][3]);
+    if t[2] <= NEAR {
+        return None;
+    }
+    let (fx, fy, cx, cy) = (cam.intrinsics[0][0], cam.intrinsics[1][1], cam.intrinsics[0][2], cam.intrinsics[1][2]);
+    // Sigma = R S S^T R^T = M M^T with M = R S.
+    let r = quat_to_mat(g.quats[i]);
+    let s = g.scales[i];
+    let m: [[f32; 3]; 3] = std::array::from_fn(|a| std::array::from_fn(|b| r[a][b] * s[b]));
+    // T = J W_rot (2x3): rows of J times the rotation part of world_to_cam.
+    let (tz, tz2) = (t[2], t[2] * t[2]);
+    let j = [[fx / tz, 0.0, -fx * t[0] / tz2], [0.0, fy / tz, -fy * t[1] / tz2]];
+    let jw: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| j[a][k] * w[k][b]).sum()));
+    // Sigma' = (JW M)(JW M)^T + 0.3 I
+    let p: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| jw[a][k] * m[k][b]).sum()));
+    let dot = |u: &[f32; 3], v: &[f32; 3]| u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
+    let (sa, sb, sc) = (dot(&p[0], &p[0]) + COV_BLUR, dot(&p[0], &p[1]), dot(&p[1], &p[1]) + COV_BLUR);
+    let det = sa * sc - sb * sb;
+    if det <= 0.0 {
+        return None;
+    }
+    let opacity = g.opacities[i];
+    // alpha >= 1/255 needs q <= 2 ln(255 o); q >= |d|^2 / lambda_max.
+    let q_max = 2.0 * (opacity / MIN_ALPHA).ln();
+    if q_max <= 0.0 {
+        return None;
+    }
+    let mid = 0.5 * (sa + sc);
+    let lambda_max = mid + (mid * mid - det).max(0.0).sqrt();
+    Some(Splat {
+        index: i,
+        depth: tz,
+        center: [fx * t[0] / tz + cx, fy * t[1] / tz + cy],
+        conic: [sc / det, -sb / det, sa / det],
+        opacity,
+        radius: (q_max * lambda_max).sqrt(),
+    })
+}
+
+/// `alpha` of a splat at pixel centre `(x, y)` before the 1/255 cut.
+#[inline]
+pub fn splat_alpha(s: &Splat, x: f32, y: f32) -> f32 {
+    let (dx, dy) = (x - s.center[0], y - s.center[1]);
+    let q = s.conic[0] * dx * dx + 2.0 * s.conic[1] * dx * dy + s.conic[2] * dy * dy;
+    (s.opacity * (-0.5 * q).exp()).min(MAX_ALPHA)
+}
+
+/// Composites `splats` (front to back) at one pixel: `(depth, alpha)`.
+#[inline]
+pub fn composite<'a>(splats: impl Iterator<Item = &'a Splat>, x: f32, y: f32) -> (f32, f32) {
+    let (mut t, mut depth, mut acc) = (1.0f32, 0.0f32, 0.0f32);
+    for s in splats {
+        let a = splat_alpha(s, x, y);
+        if a < MIN_ALPHA {
+            continue;
+        }
+        let next = t * (1.0 - a);
+        if next < MIN_TRANSMITTANCE {
+            break;
+        }
+        depth += t * a * s.depth;
+        acc += t * a;
+        t = next;
+    }
+    (depth, acc)
+}
+
+/// Front-to-back order: by camera depth, ties by index (deterministic).
+pub fn sort_front_to_back(splats: &mut [Splat]) {
+    splats.sort_by(|a, b| a.depth.total_cmp(&b.depth).then(a.index.cmp(&b.index)));
+}
+
+/// Renders depth and accumulated alpha of `g` seen from `cam`.
+pub fn render_depth(g: &Gaussians, cam: &Camera) -> DepthRender {
+    let (h, w) = (cam.height, cam.width);
+    let mut splats: Vec<Splat> = (0..g.len()).into_par_iter().filter_map(|i| project(g, i, cam)).collect();
+    sort_front_to_back(&mut splats);
+    let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
+    // Tile lists keep the global order, so each is already front to back.
+    let mut tiles: Vec<Vec<u32>> = vec![Vec::new(); tiles_x * tiles_y];
+    for (k, s) in splats.iter().enumerate() {
+        let lo_x = ((s.center[0] - s.radius - 0.5) / TILE as f32).floor().max(0.0) as usize;
+        let hi_x = ((s.center[0] + s.radius - 0.5) / TILE as f32).floor();
+        let lo_y = ((s.center[1] - s.radius - 0.5) / TILE as f32).floor().max(0.0) as usize;
+        let hi_y = ((s.center[1] + s.radius - 0.5) / TILE as f32).floor();
+        if hi_x < 0.0 || hi_y < 0.0 {
+            continue;
+        }
+        let (hi_x, hi_y) = ((hi_x as usize).min(tiles_x.saturating_sub(1)), (hi_y as usize).min(tiles_y.saturating_sub(1)));
+        for ty in lo_y..=hi_y {
+            for tx in lo_x..=hi_x {
+                tiles[ty * tiles_x + tx].push(k as u32);
+            }
+        }
+    }
+    let rendered: Vec<(usize, Vec<(f32, f32)>)> = (0..tiles.len())
+        .into_par_iter()
+        .map(|tile| {
+            let (tx, ty) = (tile % tiles_x, tile / tiles_x);
+            let list = &tiles[tile];
+            let mut px = Vec::with_capacity(TILE * TILE);
+            for r in ty * TILE..((ty + 1) * TILE).min(h) {
+                for c in tx * TILE..((tx + 1) * TILE).min(w) {
+                    px.push(composite(list.iter().map(|&k| &splats[k as usize]), c as f32 + 0.5, r as f32 + 0.5));
+                }
+            }
+            (tile, px)
+        })
+        .collect();
+    let mut out = DepthRender { depth: vec![0.0; h * w], alpha: vec![0.0; h * w] };
+    for (tile, px) in rendered {
+        let (tx, ty) = (tile % tiles_x, tile / tiles_x);
+        let mut it = px.into_iter();
+        for r in ty * TILE..((ty + 1) * TILE).min(h) {
+            for c in tx * TILE..((tx + 1) * TILE).min(w) {
+                let (d, a) = it.next().expect("one value per pixel");
+                out.depth[r * w + c] = d;
+                out.alpha[r * w + c] = a;
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn camera() -> Camera {
+        Camera {
+            intrinsics: [[60.0, 0.0, 24.0], [0.0, 55.0, 20.0], [0.0, 0.0, 1.0]],
+            world_to_cam: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+            height: 40,
+            width: 48,
+        }
+    }
+
+    /// Deterministic pseudo-random Gaussians in front of the camera.
+    fn random_gaussians(n: usize, seed: u64) -> Gaussians {
+        let mut s = seed | 1;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 1_000_000) as f32 / 1_000_000.0
+        };
+        let mut g = Gaussians::default();
+        for _ in 0..n {
+            g.means.push([next() * 1.2 - 0.6, next() * 1.0 - 0.5, 0.5 + next() * 2.0]);
+            g.quats.push([next() - 0.5, next() - 0.5, next() - 0.5, next() - 0.5]);
+            g.scales.push([0.01 + next() * 0.08, 0.01 + next() * 0.08, 0.01 + next() * 0.08]);
+            g.opacities.push(0.05 + next() * 0.9);
+        }
+        g
+    }
+
+    /// The rule with nothing culled: every Gaussian at every pixel, in global depth order.
+    fn brute_force(g: &Gaussians, cam: &Camera) -> DepthRender {
+        let mut splats: Vec<Splat> = (0..g.len())
+            .filter_map(|i| project(g, i, cam).map(|s| Splat { radius: f32::INFINITY, ..s }))
+            .collect();
+        sort_front_to_back(&mut splats);
+        let mut out = DepthRender { depth: vec![0.0; cam.height * cam.width], alpha: vec![0.0; cam.height * cam.width] };
+        for r in 0..cam.height {
+            for c in 0..cam.width {
+                let (d, a) = composite(splats.iter(), c as f32 + 0.5, r as f32 + 0.5);
+                out.depth[r * cam.width + c] = d;
+                out.alpha[r * cam.width + c] = a;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn tiled_render_equals_the_brute_force_rule() {
+        let cam = camera();
+        for (n, seed) in [(1, 3), (40, 7), (400, 11)] {
+            let g = random_gaussians(n, seed);
+            let (got, want) = (render_depth(&g, &cam), brute_force(&g, &cam));
+            assert_eq!(got, want, "{n} Gaussians");
+            let covered = want.alpha.iter().filter(|&&a| a > 0.0).count();
+            assert!(covered > 0, "{n} Gaussians: nothing rendered");
+        }
+    }
+
+    #[test]
+    fn a_single_gaussian_renders_its_depth_at_its_centre() {
+        let cam = camera();
+        // On the optical axis at 1.7 m, projecting to pixel centre (23.5, 19.5) exactly.
+        let (x, y, z) = ((23.5 - 24.0) / 60.0 * 1.7, (19.5 - 20.0) / 55.0 * 1.7, 1.7);
+        let g = Gaussians { means: vec![[x, y, z]], quats: vec![[1.0, 0.0, 0.0, 0.0]], scales: vec![[0.05; 3]], opacities: vec![0.8] };
+        let out = render_depth(&g, &cam);
+        let i = 19 * cam.width + 23;
+        assert!((out.alpha[i] - 0.8).abs() < 1e-6, "alpha {}", out.alpha[i]);
+        assert!((out.depth[i] / out.alpha[i] - 1.7).abs() < 1e-6, "depth {}", out.depth[i] / out.alpha[i]);
+        // Far from it, nothing.
+        assert_eq!(out.alpha[0], 0.0);
+    }
+
+    #[test]
+    fn behind_the_near_plane_renders_nothing() {
+        let cam = camera();
+        let g = Gaussians { means: vec![[0.0, 0.0, 0.005]], quats: vec![[1.0, 0.0, 0.0, 0.0]], scales: vec![[0.05; 3]], opacities: vec![0.9] };
+        assert!(render_depth(&g, &cam).alpha.iter().all(|&a| a == 0.0));
+    }
+
+    #[test]
+    fn composites_front_to_back_and_stops_at_the_transmittance_floor() {
+        let cam = camera();
+        let on_axis = |z: f32| [(23.5 - 24.0) / 60.0 * z, (19.5 - 20.0) / 55.0 * z, z];
+        let stack = |depths: &[f32], opacity: f32| Gaussians {
+            means: depths.iter().map(|&z| on_axis(z)).collect(),
+            quats: vec![[1.0, 0.0, 0.0, 0.0]; depths.len()],
+            scales: vec![[0.2; 3]; depths.len()],
+            opacities: vec![opacity; depths.len()],
+        };
+        let i = 19 * cam.width + 23;
+        // Given back to front; composited front to back: 0.95 at 1 m, then 0.05 * 0.95 at 2 m,
+        // 0.0025 * 0.95 at 3 m; the 4 m one would leave T = 6.25e-6 < 1e-4, so it is not added.
+        let out = render_depth(&stack(&[4.0, 3.0, 2.0, 1.0], 0.95), &cam);
+        let want_depth = 0.95 * 1.0 + 0.05 * 0.95 * 2.0 + 0.0025 * 0.95 * 3.0;
+        assert!((out.depth[i] - want_depth).abs() < 1e-5, "depth {} vs {want_depth}", out.depth[i]);
+        assert!((out.alpha[i] - 0.999_875).abs() < 1e-6, "alpha {}", out.alpha[i]);
+        // Opacity is capped at 0.99.
+        let out = render_depth(&stack(&[1.0], 1.0), &cam);
+        assert!((out.alpha[i] - 0.99).abs() < 1e-6);
+    }
+}
