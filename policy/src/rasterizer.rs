@@ -87,6 +87,9 @@ pub struct Splat {
     pub opacity: f32,
     /// Pixels farther than this from the centre get `alpha < 1/255`.
     pub radius: f32,
+    /// Past this `q` alpha is below 1/255 with margin, so `exp` need not run (`2 ln(255 o)`
+    /// plus 1e-3: never decides a pixel the full rule would decide otherwise).
+    pub q_cut: f32,
 }
 
 /// Rotation matrix of a (w, x, y, z) quaternion, normalised first.
@@ -140,14 +143,19 @@ pub fn project(g: &Gaussians, i: usize, cam: &Camera) -> Option<Splat> {
         conic: [sc / det, -sb / det, sa / det],
         opacity,
         radius: (q_max * lambda_max).sqrt(),
+        q_cut: q_max + 1e-3,
     })
 }
 
-/// `alpha` of a splat at pixel centre `(x, y)` before the 1/255 cut.
+/// `alpha` of a splat at pixel centre `(x, y)` before the 1/255 cut; 0 when it is certainly
+/// below the cut.
 #[inline]
 pub fn splat_alpha(s: &Splat, x: f32, y: f32) -> f32 {
     let (dx, dy) = (x - s.center[0], y - s.center[1]);
     let q = s.conic[0] * dx * dx + 2.0 * s.conic[1] * dx * dy + s.conic[2] * dy * dy;
+    if q > s.q_cut {
+        return 0.0;
+    }
     (s.opacity * (-0.5 * q).exp()).min(MAX_ALPHA)
 }
 
