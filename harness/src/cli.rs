@@ -51,6 +51,9 @@ pub enum Command {
 pub enum PolicyCommand {
     /// Check the Rust pi0 against a golden directory (pi0_tiny format): max abs error per output.
     Golden { dir: PathBuf },
+    /// Render depth and alpha of 3D Gaussians (and gradients, given grad_depth) from a
+    /// safetensors file; see policy/src/rasterizer.rs for the tensors.
+    RenderDepth { input: PathBuf, output: PathBuf },
 }
 
 #[derive(Debug, Args)]

@@ -48,6 +48,10 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             println!("{report}");
             Ok(if report.all_within() { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
+        Some(Command::Policy(PolicyCommand::RenderDepth { input, output })) => {
+            geopredict_policy::rasterizer::render_file(&input, &output)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Worker { stack, venv }) => {
             geopredict_envs::worker::run(&geopredict_envs::pyenv::PythonEnv { stack, venv })?;
             Ok(ExitCode::SUCCESS)

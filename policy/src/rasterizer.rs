@@ -1,6 +1,6 @@
-//! Depth rasterizer for 3D Gaussians (GeoPredict's predictive depth head), forward pass: the
-//! 3DGS rule as gsplat implements it, with the constants stated in issue 4 so that there is
-//! one answer.
+//! Depth rasterizer for 3D Gaussians (GeoPredict's predictive depth head), forward and
+//! backward: the 3DGS rule as gsplat implements it, with the constants stated in issue 4 so
+//! that there is one answer.
 //!
 //! Per Gaussian: camera-space centre `t = W mu + b` (skipped when `t_z <= 0.01`);
 //! `Sigma = R S S^T R^T`; screen covariance `Sigma' = J W Sigma W^T J^T + 0.3 I` with the
@@ -184,8 +184,14 @@ pub fn sort_front_to_back(splats: &mut [Splat]) {
     splats.sort_by(|a, b| a.depth.total_cmp(&b.depth).then(a.index.cmp(&b.index)));
 }
 
-/// Renders depth and accumulated alpha of `g` seen from `cam`.
-pub fn render_depth(g: &Gaussians, cam: &Camera) -> DepthRender {
+/// Projected, sorted splats and, per 16x16 tile, the splats that may reach it (front to back).
+struct Binned {
+    splats: Vec<Splat>,
+    tiles: Vec<Vec<u32>>,
+    tiles_x: usize,
+}
+
+fn bin(g: &Gaussians, cam: &Camera) -> Binned {
     let (h, w) = (cam.height, cam.width);
     let mut splats: Vec<Splat> = (0..g.len()).into_par_iter().filter_map(|i| project(g, i, cam)).collect();
     sort_front_to_back(&mut splats);
@@ -207,33 +213,270 @@ pub fn render_depth(g: &Gaussians, cam: &Camera) -> DepthRender {
             }
         }
     }
+    Binned { splats, tiles, tiles_x }
+}
+
+/// Pixel coordinates `(row, col)` of a tile, row-major.
+fn tile_pixels(tile: usize, tiles_x: usize, h: usize, w: usize) -> impl Iterator<Item = (usize, usize)> {
+    let (tx, ty) = (tile % tiles_x, tile / tiles_x);
+    (ty * TILE..((ty + 1) * TILE).min(h)).flat_map(move |r| (tx * TILE..((tx + 1) * TILE).min(w)).map(move |c| (r, c)))
+}
+
+/// Renders depth and accumulated alpha of `g` seen from `cam`.
+pub fn render_depth(g: &Gaussians, cam: &Camera) -> DepthRender {
+    let (h, w) = (cam.height, cam.width);
+    let Binned { splats, tiles, tiles_x } = bin(g, cam);
     let rendered: Vec<(usize, Vec<(f32, f32)>)> = (0..tiles.len())
         .into_par_iter()
         .map(|tile| {
-            let (tx, ty) = (tile % tiles_x, tile / tiles_x);
             let list = &tiles[tile];
-            let mut px = Vec::with_capacity(TILE * TILE);
-            for r in ty * TILE..((ty + 1) * TILE).min(h) {
-                for c in tx * TILE..((tx + 1) * TILE).min(w) {
-                    px.push(composite(list.iter().map(|&k| &splats[k as usize]), c as f32 + 0.5, r as f32 + 0.5));
-                }
-            }
+            let px: Vec<(f32, f32)> = tile_pixels(tile, tiles_x, h, w)
+                .map(|(r, c)| composite(list.iter().map(|&k| &splats[k as usize]), c as f32 + 0.5, r as f32 + 0.5))
+                .collect();
             (tile, px)
         })
         .collect();
     let mut out = DepthRender { depth: vec![0.0; h * w], alpha: vec![0.0; h * w] };
     for (tile, px) in rendered {
-        let (tx, ty) = (tile % tiles_x, tile / tiles_x);
-        let mut it = px.into_iter();
-        for r in ty * TILE..((ty + 1) * TILE).min(h) {
-            for c in tx * TILE..((tx + 1) * TILE).min(w) {
-                let (d, a) = it.next().expect("one value per pixel");
-                out.depth[r * w + c] = d;
-                out.alpha[r * w + c] = a;
-            }
+        for ((r, c), (d, a)) in tile_pixels(tile, tiles_x, h, w).zip(px) {
+            out.depth[r * w + c] = d;
+            out.alpha[r * w + c] = a;
         }
     }
     out
+}
+
+/// Gradients of `sum(grad_depth * depth)` with respect to the Gaussians' parameters.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GaussianGrads {
+    pub means: Vec<[f32; 3]>,
+    pub quats: Vec<[f32; 4]>,
+    pub scales: Vec<[f32; 3]>,
+    pub opacities: Vec<f32>,
+}
+
+/// Per-splat gradient of the loss with respect to its screen-space quantities.
+#[derive(Debug, Clone, Copy, Default)]
+struct ScreenGrad {
+    opacity: f32,
+    center: [f32; 2],
+    conic: [f32; 3],
+    depth: f32,
+}
+
+/// Backward pass of [`render_depth`]'s depth: `grad_depth` is `[height, width]`. Alpha capped
+/// at 0.99, skipped contributions and the transmittance stop pass no gradient (as in gsplat).
+pub fn render_depth_backward(g: &Gaussians, cam: &Camera, grad_depth: &[f32]) -> GaussianGrads {
+    let (h, w) = (cam.height, cam.width);
+    assert_eq!(grad_depth.len(), h * w, "grad_depth must be [height, width]");
+    let Binned { splats, tiles, tiles_x } = bin(g, cam);
+    // Per tile: screen-space gradients of the splats it touched, merged afterwards.
+    let per_tile: Vec<Vec<(u32, ScreenGrad)>> = (0..tiles.len())
+        .into_par_iter()
+        .map(|tile| {
+            let list = &tiles[tile];
+            let mut acc: std::collections::HashMap<u32, ScreenGrad> = std::collections::HashMap::new();
+            let mut used: Vec<(u32, f32, f32)> = Vec::new(); // (splat, alpha, T before)
+            for (r, c) in tile_pixels(tile, tiles_x, h, w) {
+                let gd = grad_depth[r * w + c];
+                if gd == 0.0 {
+                    continue;
+                }
+                let (x, y) = (c as f32 + 0.5, r as f32 + 0.5);
+                // Forward again, remembering what contributed.
+                used.clear();
+                let mut t = 1.0f32;
+                for &k in list {
+                    let a = splat_alpha(&splats[k as usize], x, y);
+                    if a < MIN_ALPHA {
+                        continue;
+                    }
+                    let next = t * (1.0 - a);
+                    if next < MIN_TRANSMITTANCE {
+                        break;
+                    }
+                    used.push((k, a, t));
+                    t = next;
+                }
+                // Back to front: suffix = sum over later contributions of T_j a_j d_j.
+                let mut suffix = 0.0f32;
+                for &(k, a, t_i) in used.iter().rev() {
+                    let s = &splats[k as usize];
+                    let e = acc.entry(k).or_default();
+                    e.depth += gd * t_i * a;
+                    let d_alpha = gd * (t_i * s.depth - suffix / (1.0 - a));
+                    suffix += t_i * a * s.depth;
+                    if s.opacity * 1.0 >= MAX_ALPHA && a >= MAX_ALPHA {
+                        continue; // capped: alpha does not move
+                    }
+                    let gauss = a / s.opacity;
+                    e.opacity += d_alpha * gauss;
+                    // alpha = o exp(-q/2): d alpha / d q = -alpha / 2.
+                    let d_q = -0.5 * a * d_alpha;
+                    let (dx, dy) = (x - s.center[0], y - s.center[1]);
+                    e.conic[0] += d_q * dx * dx;
+                    e.conic[1] += d_q * 2.0 * dx * dy;
+                    e.conic[2] += d_q * dy * dy;
+                    // q depends on the centre through dx, dy.
+                    e.center[0] += -d_q * (2.0 * s.conic[0] * dx + 2.0 * s.conic[1] * dy);
+                    e.center[1] += -d_q * (2.0 * s.conic[1] * dx + 2.0 * s.conic[2] * dy);
+                }
+            }
+            acc.into_iter().collect()
+        })
+        .collect();
+    let mut screen = vec![ScreenGrad::default(); splats.len()];
+    for (k, sg) in per_tile.into_iter().flatten() {
+        let e = &mut screen[k as usize];
+        e.opacity += sg.opacity;
+        e.depth += sg.depth;
+        for i in 0..2 {
+            e.center[i] += sg.center[i];
+        }
+        for i in 0..3 {
+            e.conic[i] += sg.conic[i];
+        }
+    }
+    let mut out = GaussianGrads {
+        means: vec![[0.0; 3]; g.len()],
+        quats: vec![[0.0; 4]; g.len()],
+        scales: vec![[0.0; 3]; g.len()],
+        opacities: vec![0.0; g.len()],
+    };
+    for (s, sg) in splats.iter().zip(&screen) {
+        chain_to_parameters(g, s.index, cam, sg, &mut out);
+    }
+    out
+}
+
+type M3 = [[f32; 3]; 3];
+
+/// From screen-space gradients to the Gaussian's mean, quaternion, scales and opacity.
+fn chain_to_parameters(g: &Gaussians, i: usize, cam: &Camera, sg: &ScreenGrad, out: &mut GaussianGrads) {
+    let wm = &cam.world_to_cam;
+    let mu = g.means[i];
+    let t: [f32; 3] = std::array::from_fn(|r| wm[r][0] * mu[0] + wm[r][1] * mu[1] + wm[r][2] * mu[2] + wm[r][3]);
+    let (fx, fy) = (cam.intrinsics[0][0], cam.intrinsics[1][1]);
+    let (tz, tz2, tz3) = (t[2], t[2] * t[2], t[2] * t[2] * t[2]);
+    let r = quat_to_mat(g.quats[i]);
+    let sc = g.scales[i];
+    let m: M3 = std::array::from_fn(|a| std::array::from_fn(|b| r[a][b] * sc[b]));
+    let j = [[fx / tz, 0.0, -fx * t[0] / tz2], [0.0, fy / tz, -fy * t[1] / tz2]];
+    let jw: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| j[a][k] * wm[k][b]).sum()));
+    let p: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| jw[a][k] * m[k][b]).sum()));
+    let dot = |u: &[f32; 3], v: &[f32; 3]| u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
+    let (sa, sb, scc) = (dot(&p[0], &p[0]) + COV_BLUR, dot(&p[0], &p[1]), dot(&p[1], &p[1]) + COV_BLUR);
+    let det = sa * scc - sb * sb;
+    let conic = [[scc / det, -sb / det], [-sb / det, sa / det]];
+    // dL/dC as a symmetric matrix (q uses 2b, so b's gradient splits over two entries).
+    let gc = [[sg.conic[0], 0.5 * sg.conic[1]], [0.5 * sg.conic[1], sg.conic[2]]];
+    // C = Sigma'^-1: dL/dSigma' = -C gC C.
+    let cg: [[f32; 2]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..2).map(|k| conic[a][k] * gc[k][b]).sum()));
+    let gs: [[f32; 2]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| -(0..2).map(|k| cg[a][k] * conic[k][b]).sum::<f32>()));
+    // Sigma' = P P^T + 0.3 I: dL/dP = 2 gS P (gS symmetric).
+    let gp: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| 2.0 * (0..2).map(|k| gs[a][k] * p[k][b]).sum::<f32>()));
+    // P = JW M.
+    let gm: M3 = std::array::from_fn(|a| std::array::from_fn(|b| (0..2).map(|k| jw[k][a] * gp[k][b]).sum()));
+    let gjw: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| gp[a][k] * m[b][k]).sum()));
+    // JW = J W_rot: dL/dJ = gJW W_rot^T.
+    let gj: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| gjw[a][k] * wm[b][k]).sum()));
+    // Camera-space centre: through J, the projected centre and the depth.
+    let mut gt = [0.0f32; 3];
+    gt[2] += gj[0][0] * (-fx / tz2) + gj[1][1] * (-fy / tz2);
+    gt[0] += gj[0][2] * (-fx / tz2);
+    gt[2] += gj[0][2] * (2.0 * fx * t[0] / tz3);
+    gt[1] += gj[1][2] * (-fy / tz2);
+    gt[2] += gj[1][2] * (2.0 * fy * t[1] / tz3);
+    gt[0] += sg.center[0] * fx / tz;
+    gt[2] += sg.center[0] * (-fx * t[0] / tz2);
+    gt[1] += sg.center[1] * fy / tz;
+    gt[2] += sg.center[1] * (-fy * t[1] / tz2);
+    gt[2] += sg.depth;
+    // t = W mu + b.
+    for b in 0..3 {
+        out.means[i][b] += (0..3).map(|a| wm[a][b] * gt[a]).sum::<f32>();
+    }
+    // M = R diag(s).
+    for b in 0..3 {
+        out.scales[i][b] += (0..3).map(|a| gm[a][b] * r[a][b]).sum::<f32>();
+    }
+    let gr: M3 = std::array::from_fn(|a| std::array::from_fn(|b| gm[a][b] * sc[b]));
+    out.quats[i] = add4(out.quats[i], quat_grad(g.quats[i], &gr));
+    out.opacities[i] += sg.opacity;
+}
+
+fn add4(a: [f32; 4], b: [f32; 4]) -> [f32; 4] {
+    std::array::from_fn(|k| a[k] + b[k])
+}
+
+/// Gradient with respect to the raw (unnormalised) quaternion, given dL/dR.
+fn quat_grad(q: [f32; 4], gr: &M3) -> [f32; 4] {
+    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+    let [w, x, y, z] = q.map(|v| v / n);
+    // dR/dw, dR/dx, dR/dy, dR/dz of quat_to_mat at the unit quaternion.
+    let dw: M3 = [[0.0, -2.0 * z, 2.0 * y], [2.0 * z, 0.0, -2.0 * x], [-2.0 * y, 2.0 * x, 0.0]];
+    let dx: M3 = [[0.0, 2.0 * y, 2.0 * z], [2.0 * y, -4.0 * x, -2.0 * w], [2.0 * z, 2.0 * w, -4.0 * x]];
+    let dy: M3 = [[-4.0 * y, 2.0 * x, 2.0 * w], [2.0 * x, 0.0, 2.0 * z], [-2.0 * w, 2.0 * z, -4.0 * y]];
+    let dz: M3 = [[-4.0 * z, -2.0 * w, 2.0 * x], [2.0 * w, -4.0 * z, 2.0 * y], [2.0 * x, 2.0 * y, 0.0]];
+    let inner = |d: &M3| (0..3).flat_map(|a| (0..3).map(move |b| (a, b))).map(|(a, b)| d[a][b] * gr[a][b]).sum::<f32>();
+    let gu = [inner(&dw), inner(&dx), inner(&dy), inner(&dz)];
+    // Through the normalisation u = q / |q|: dL/dq = (gu - u (u . gu)) / |q|.
+    let u = [w, x, y, z];
+    let ug: f32 = (0..4).map(|k| u[k] * gu[k]).sum();
+    std::array::from_fn(|k| (gu[k] - u[k] * ug) / n)
+}
+
+/// `geopredict-eval policy render-depth IN OUT`: reads `means` [N,3], `quats` [N,4], `scales`
+/// [N,3], `opacities` [N], `K` [3,3], `world_to_cam` [4,4] (f32), `image_hw` (i64 [2]) and
+/// optionally `grad_depth` [H,W] from IN; writes `depth` and `alpha` [H,W], and with
+/// `grad_depth` the gradients `grad_means`, `grad_quats`, `grad_scales`, `grad_opacities`.
+pub fn render_file(input: &std::path::Path, output: &std::path::Path) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use candle_core::{DType, Device, Tensor};
+    let dev = Device::Cpu;
+    let t = candle_core::safetensors::load(input, &dev).with_context(|| format!("reading {}", input.display()))?;
+    let get = |name: &str, dims: &[Option<usize>]| -> anyhow::Result<Vec<f32>> {
+        let x = t.get(name).with_context(|| format!("{} has no tensor `{name}`", input.display()))?;
+        let ok = x.dims().len() == dims.len() && x.dims().iter().zip(dims).all(|(&d, want)| want.is_none_or(|w| w == d));
+        anyhow::ensure!(ok, "tensor `{name}` has shape {:?}, expected {dims:?} (None = any)", x.dims());
+        Ok(x.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?)
+    };
+    let rows3 = |v: Vec<f32>| v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect::<Vec<_>>();
+    let means = rows3(get("means", &[None, Some(3)])?);
+    let n = means.len();
+    let g = Gaussians {
+        means,
+        quats: get("quats", &[Some(n), Some(4)])?.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        scales: rows3(get("scales", &[Some(n), Some(3)])?),
+        opacities: get("opacities", &[Some(n)])?,
+    };
+    let k = get("K", &[Some(3), Some(3)])?;
+    let w2c = get("world_to_cam", &[Some(4), Some(4)])?;
+    let hw = t.get("image_hw").with_context(|| format!("{} has no tensor `image_hw`", input.display()))?;
+    let hw: Vec<i64> = hw.to_dtype(DType::I64)?.flatten_all()?.to_vec1()?;
+    anyhow::ensure!(hw.len() == 2 && hw[0] > 0 && hw[1] > 0, "`image_hw` must be two positive sizes, got {hw:?}");
+    let (h, w) = (hw[0] as usize, hw[1] as usize);
+    let cam = Camera {
+        intrinsics: std::array::from_fn(|r| std::array::from_fn(|c| k[r * 3 + c])),
+        world_to_cam: std::array::from_fn(|r| std::array::from_fn(|c| w2c[r * 4 + c])),
+        height: h,
+        width: w,
+    };
+    let out = render_depth(&g, &cam);
+    let mut tensors = std::collections::HashMap::new();
+    tensors.insert("depth".to_string(), Tensor::from_vec(out.depth, (h, w), &dev)?);
+    tensors.insert("alpha".to_string(), Tensor::from_vec(out.alpha, (h, w), &dev)?);
+    if t.contains_key("grad_depth") {
+        let gd = get("grad_depth", &[Some(h), Some(w)])?;
+        let grads = render_depth_backward(&g, &cam, &gd);
+        let flat3 = |v: Vec<[f32; 3]>| v.into_iter().flatten().collect::<Vec<f32>>();
+        tensors.insert("grad_means".into(), Tensor::from_vec(flat3(grads.means), (n, 3), &dev)?);
+        tensors.insert("grad_quats".into(), Tensor::from_vec(grads.quats.into_iter().flatten().collect::<Vec<f32>>(), (n, 4), &dev)?);
+        tensors.insert("grad_scales".into(), Tensor::from_vec(flat3(grads.scales), (n, 3), &dev)?);
+        tensors.insert("grad_opacities".into(), Tensor::from_vec(grads.opacities, n, &dev)?);
+    }
+    candle_core::safetensors::save(&tensors, output).with_context(|| format!("writing {}", output.display()))?;
+    Ok(())
 }
 
 #[cfg(test)]
@@ -338,5 +581,50 @@ mod tests {
         // Opacity is capped at 0.99.
         let out = render_depth(&stack(&[1.0], 1.0), &cam);
         assert!((out.alpha[i] - 0.99).abs() < 1e-6);
+    }
+
+    /// Central finite difference of sum(grad * depth) in f64 around parameter `set`.
+    fn fd(g: &Gaussians, cam: &Camera, grad: &[f32], eps: f32, set: impl Fn(&mut Gaussians, f32)) -> f64 {
+        let loss = |g: &Gaussians| render_depth(g, cam).depth.iter().zip(grad).map(|(&d, &w)| d as f64 * w as f64).sum::<f64>();
+        let (mut plus, mut minus) = (g.clone(), g.clone());
+        set(&mut plus, eps);
+        set(&mut minus, -eps);
+        (loss(&plus) - loss(&minus)) / (2.0 * eps as f64)
+    }
+
+    #[test]
+    fn backward_matches_central_finite_differences() {
+        let cam = camera();
+        // Three overlapping Gaussians near the optical axis at different depths, so the gradient
+        // runs through compositing; the loss weights only a window around their centres, away
+        // from the 1/255 edges where the rule is discontinuous.
+        let g = Gaussians {
+            means: vec![[0.02, -0.01, 1.0], [-0.03, 0.02, 1.6], [0.0, 0.03, 2.2]],
+            quats: vec![[0.9, 0.1, -0.2, 0.3], [0.7, -0.3, 0.2, 0.1], [1.0, 0.2, 0.1, -0.1]],
+            scales: vec![[0.15, 0.1, 0.12], [0.2, 0.18, 0.13], [0.25, 0.3, 0.2]],
+            opacities: vec![0.5, 0.6, 0.7],
+        };
+        let mut grad = vec![0.0f32; cam.height * cam.width];
+        for r in 17..24 {
+            for c in 21..28 {
+                grad[r * cam.width + c] = 1.0 + 0.1 * ((r * 7 + c * 3) % 5) as f32;
+            }
+        }
+        let an = render_depth_backward(&g, &cam, &grad);
+        let check = |name: &str, analytic: f32, numeric: f64| {
+            // 2 % plus the finite difference's own noise (an f32 loss of ~50, differenced).
+            let tol = 2e-2 * numeric.abs() + 1e-3;
+            assert!((analytic as f64 - numeric).abs() <= tol, "{name}: analytic {analytic} vs finite difference {numeric}");
+        };
+        for i in 0..3 {
+            for k in 0..3 {
+                check(&format!("mean[{i}][{k}]"), an.means[i][k], fd(&g, &cam, &grad, 5e-3, |g, e| g.means[i][k] += e));
+                check(&format!("scale[{i}][{k}]"), an.scales[i][k], fd(&g, &cam, &grad, 5e-3, |g, e| g.scales[i][k] += e));
+            }
+            for k in 0..4 {
+                check(&format!("quat[{i}][{k}]"), an.quats[i][k], fd(&g, &cam, &grad, 5e-3, |g, e| g.quats[i][k] += e));
+            }
+            check(&format!("opacity[{i}]"), an.opacities[i], fd(&g, &cam, &grad, 5e-3, |g, e| g.opacities[i] += e));
+        }
     }
 }
