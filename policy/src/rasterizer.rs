@@ -103,31 +103,52 @@ pub fn quat_to_mat(q: [f32; 4]) -> [[f32; 3]; 3] {
     ]
 }
 
-/// Projects Gaussian `i`; `None` when it is behind the near plane or can never reach 1/255.
-pub fn project(g: &Gaussians, i: usize, cam: &Camera) -> Option<Splat> {
+/// The projection of one Gaussian and its intermediates (the backward pass needs them too).
+struct Geometry {
+    /// Camera-space centre.
+    t: [f32; 3],
+    /// Rotation and `M = R S` (`Sigma = M M^T`).
+    r: [[f32; 3]; 3],
+    m: [[f32; 3]; 3],
+    /// `J W_rot` (2x3) and `P = J W_rot M`, so `Sigma' = P P^T + 0.3 I`.
+    jw: [[f32; 3]; 2],
+    p: [[f32; 3]; 2],
+    /// `Sigma'` entries `[[sa, sb], [sb, sc]]` and its determinant.
+    sa: f32,
+    sb: f32,
+    sc: f32,
+    det: f32,
+}
+
+/// `None` behind the near plane.
+fn geometry(g: &Gaussians, i: usize, cam: &Camera) -> Option<Geometry> {
     let w = &cam.world_to_cam;
     let mu = g.means[i];
     let t: [f32; 3] = std::array::from_fn(|r| w[r][0] * mu[0] + w[r][1] * mu[1] + w[r][2] * mu[2] + w[r][3]);
     if t[2] <= NEAR {
         return None;
     }
-    let (fx, fy, cx, cy) = (cam.intrinsics[0][0], cam.intrinsics[1][1], cam.intrinsics[0][2], cam.intrinsics[1][2]);
-    // Sigma = R S S^T R^T = M M^T with M = R S.
+    let (fx, fy) = (cam.intrinsics[0][0], cam.intrinsics[1][1]);
     let r = quat_to_mat(g.quats[i]);
     let s = g.scales[i];
     let m: [[f32; 3]; 3] = std::array::from_fn(|a| std::array::from_fn(|b| r[a][b] * s[b]));
-    // T = J W_rot (2x3): rows of J times the rotation part of world_to_cam.
+    // The pinhole's Jacobian at the (unclamped) centre, times the rotation part of world_to_cam.
     let (tz, tz2) = (t[2], t[2] * t[2]);
     let j = [[fx / tz, 0.0, -fx * t[0] / tz2], [0.0, fy / tz, -fy * t[1] / tz2]];
     let jw: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| j[a][k] * w[k][b]).sum()));
-    // Sigma' = (JW M)(JW M)^T + 0.3 I
     let p: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| jw[a][k] * m[k][b]).sum()));
     let dot = |u: &[f32; 3], v: &[f32; 3]| u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
     let (sa, sb, sc) = (dot(&p[0], &p[0]) + COV_BLUR, dot(&p[0], &p[1]), dot(&p[1], &p[1]) + COV_BLUR);
-    let det = sa * sc - sb * sb;
+    Some(Geometry { t, r, m, jw, p, sa, sb, sc, det: sa * sc - sb * sb })
+}
+
+/// Projects Gaussian `i`; `None` when it is behind the near plane or can never reach 1/255.
+pub fn project(g: &Gaussians, i: usize, cam: &Camera) -> Option<Splat> {
+    let Geometry { t, sa, sb, sc, det, .. } = geometry(g, i, cam)?;
     if det <= 0.0 {
         return None;
     }
+    let (fx, fy, cx, cy) = (cam.intrinsics[0][0], cam.intrinsics[1][1], cam.intrinsics[0][2], cam.intrinsics[1][2]);
     let opacity = g.opacities[i];
     // alpha >= 1/255 needs q <= 2 ln(255 o); q >= |d|^2 / lambda_max.
     let q_max = 2.0 * (opacity / MIN_ALPHA).ln();
@@ -138,8 +159,8 @@ pub fn project(g: &Gaussians, i: usize, cam: &Camera) -> Option<Splat> {
     let lambda_max = mid + (mid * mid - det).max(0.0).sqrt();
     Some(Splat {
         index: i,
-        depth: tz,
-        center: [fx * t[0] / tz + cx, fy * t[1] / tz + cy],
+        depth: t[2],
+        center: [fx * t[0] / t[2] + cx, fy * t[1] / t[2] + cy],
         conic: [sc / det, -sb / det, sa / det],
         opacity,
         radius: (q_max * lambda_max).sqrt(),
@@ -354,19 +375,10 @@ type M3 = [[f32; 3]; 3];
 /// From screen-space gradients to the Gaussian's mean, quaternion, scales and opacity.
 fn chain_to_parameters(g: &Gaussians, i: usize, cam: &Camera, sg: &ScreenGrad, out: &mut GaussianGrads) {
     let wm = &cam.world_to_cam;
-    let mu = g.means[i];
-    let t: [f32; 3] = std::array::from_fn(|r| wm[r][0] * mu[0] + wm[r][1] * mu[1] + wm[r][2] * mu[2] + wm[r][3]);
+    let Some(Geometry { t, r, m, jw, p, sa, sb, sc: scc, det }) = geometry(g, i, cam) else { return };
     let (fx, fy) = (cam.intrinsics[0][0], cam.intrinsics[1][1]);
     let (tz, tz2, tz3) = (t[2], t[2] * t[2], t[2] * t[2] * t[2]);
-    let r = quat_to_mat(g.quats[i]);
     let sc = g.scales[i];
-    let m: M3 = std::array::from_fn(|a| std::array::from_fn(|b| r[a][b] * sc[b]));
-    let j = [[fx / tz, 0.0, -fx * t[0] / tz2], [0.0, fy / tz, -fy * t[1] / tz2]];
-    let jw: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| j[a][k] * wm[k][b]).sum()));
-    let p: [[f32; 3]; 2] = std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|k| jw[a][k] * m[k][b]).sum()));
-    let dot = |u: &[f32; 3], v: &[f32; 3]| u[0] * v[0] + u[1] * v[1] + u[2] * v[2];
-    let (sa, sb, scc) = (dot(&p[0], &p[0]) + COV_BLUR, dot(&p[0], &p[1]), dot(&p[1], &p[1]) + COV_BLUR);
-    let det = sa * scc - sb * sb;
     let conic = [[scc / det, -sb / det], [-sb / det, sa / det]];
     // dL/dC as a symmetric matrix (q uses 2b, so b's gradient splits over two entries).
     let gc = [[sg.conic[0], 0.5 * sg.conic[1]], [0.5 * sg.conic[1], sg.conic[2]]];
