@@ -69,3 +69,59 @@ fn pi0_drives_a_closed_loop_libero_episode() {
     let moved: f64 = (0..3).map(|i| (a[i].as_f64().unwrap() - b[i].as_f64().unwrap()).powi(2)).sum::<f64>().sqrt();
     assert!(moved > 1e-3, "pi0 moved the end effector {moved} m from the zero policy's");
 }
+
+#[test]
+fn geopredict_checkpoint_drives_libero_and_records_its_predictions() {
+    let tmp = tempfile::tempdir().unwrap();
+    let golden = golden_dir();
+    let golden = golden.to_str().unwrap();
+    let geo_dir = tmp.path().join("geopredict_tiny");
+    let geo = geo_dir.to_str().unwrap();
+    eval_ok(&["policy", "init-geopredict", golden, geo, "--seed", "3"]);
+    let cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(geo_dir.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["geopredict"]["voxel_size"], 0.04);
+    assert_eq!(cfg["vision"]["width"], 192, "the pi0 config is kept");
+
+    // An existing output folder is refused and left as it was.
+    let before = std::fs::metadata(geo_dir.join("model.safetensors")).unwrap().modified().unwrap();
+    let out = eval(&["policy", "init-geopredict", golden, geo]);
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(err.contains("already exists") && err.trim_end().lines().count() == 1, "{err}");
+    assert_eq!(std::fs::metadata(geo_dir.join("model.safetensors")).unwrap().modified().unwrap(), before);
+
+    let tok = tmp.path().join("tokenizer.model");
+    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    let tok = tok.to_str().unwrap();
+    let common_args = ["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10", "--tokenizer", tok];
+
+    // Each checkpoint kind is refused under the other policy name, before anything is written.
+    for (policy, ckpt, says) in [("pi0", geo, "use --policy geopredict"), ("geopredict", golden, "no `geopredict` section")] {
+        let dir = tmp.path().join(format!("refused_{policy}"));
+        let mut args = common_args.to_vec();
+        args.extend(["--policy", policy, "--checkpoint", ckpt, "--out", dir.to_str().unwrap()]);
+        let out = eval(&args);
+        assert_eq!(out.status.code(), Some(1));
+        assert!(String::from_utf8(out.stderr).unwrap().contains(says));
+        assert!(!dir.exists());
+    }
+
+    let run = tmp.path().join("run");
+    let mut args = common_args.to_vec();
+    args.extend(["--policy", "geopredict", "--checkpoint", geo, "--rerun", "all", "--predicted-depth", "--out", run.to_str().unwrap()]);
+    eval_ok(&args);
+    let rec = &records(&run)[0];
+    assert_eq!(rec["steps"], 10);
+    assert!(rec["policy"].as_str().unwrap().starts_with("geopredict:"), "{rec}");
+    let rrd = run.join("recordings/libero-object_task00_init00.rrd");
+    let printed = std::process::Command::new(common::rerun_cli()).args(["rrd", "print", "-v", rrd.to_str().unwrap()]).output().unwrap();
+    assert!(printed.status.success());
+    let printed = String::from_utf8_lossy(&printed.stdout);
+    for column in [
+        "/world/predictions/tracks@LineStrips3D:",
+        "/world/cameras/agentview/image/predicted_depth@DepthImage:",
+        "/predictions/depth_error/agentview@Image:",
+    ] {
+        assert!(printed.contains(column), "{column} in the recording");
+    }
+}

@@ -152,6 +152,7 @@ fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> R
         rerun: crate::recording::KeepRecordings::Off,
         rerun_connect: None,
         video: crate::recording::KeepRecordings::Off,
+        predicted_depth: false,
         out: Some(PathBuf::from(out)),
     };
     let spec = run_args.lower()?;

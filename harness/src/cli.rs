@@ -54,6 +54,14 @@ pub enum PolicyCommand {
     /// Render depth and alpha of 3D Gaussians (and gradients, given grad_depth) from a
     /// safetensors file; see policy/src/rasterizer.rs for the tensors.
     RenderDepth { input: PathBuf, output: PathBuf },
+    /// Make a GeoPredict checkpoint from a pi0 one: the pi0 weights plus the new tensors
+    /// initialised from --seed, config.json with the paper's `geopredict` settings.
+    InitGeopredict {
+        pi0_dir: PathBuf,
+        out_dir: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 #[derive(Debug, Args)]
@@ -71,10 +79,12 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
     /// Policy: `zero` (holds still, gripper open), `zero-predicting` (zero plus stand-in track
-    /// and depth predictions, to check recordings' prediction views), or `pi0` (needs --checkpoint).
+    /// and depth predictions, to check recordings' prediction views), `pi0` or `geopredict`
+    /// (both need --checkpoint; a GeoPredict checkpoint has a `geopredict` config section).
     #[arg(long, default_value = "zero")]
     pub policy: String,
-    /// Checkpoint directory for `--policy pi0` (config.json, *.safetensors, norm_stats.json).
+    /// Checkpoint directory for `--policy pi0|geopredict` (config.json, *.safetensors,
+    /// norm_stats.json).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// SentencePiece tokenizer for `--policy pi0` when the checkpoint folder has none
@@ -111,6 +121,10 @@ pub struct RunArgs {
     /// mp4 per episode in <out>/videos/ (cameras side by side, 20 fps): `off`, `failures`, `all`.
     #[arg(long, value_enum, default_value = "off")]
     pub video: KeepRecordings,
+    /// GeoPredict: also decode the predicted Gaussians at each replan and render every camera's
+    /// predicted depth into the recordings (costs a render per camera; actions are unchanged).
+    #[arg(long)]
+    pub predicted_depth: bool,
     /// Output folder (default: results/<suite>_<policy>_<protocol>_<UTC time>). An existing
     /// folder of the same protocol and policy is resumed.
     #[arg(long)]
@@ -157,10 +171,11 @@ pub struct RunSpec {
     pub rerun: KeepRecordings,
     pub rerun_connect: Option<String>,
     pub video: KeepRecordings,
+    pub predicted_depth: bool,
     pub out: PathBuf,
 }
 
-pub const POLICIES: [&str; 3] = ["zero", "zero-predicting", "pi0"];
+pub const POLICIES: [&str; 4] = ["zero", "zero-predicting", "pi0", "geopredict"];
 
 impl RunArgs {
     pub fn lower(&self) -> Result<RunSpec> {
@@ -198,8 +213,14 @@ impl RunArgs {
         if !POLICIES.contains(&self.policy.as_str()) {
             bail!("unknown policy {:?}; valid: {}", self.policy, POLICIES.join(", "));
         }
-        if self.policy == "pi0" && self.checkpoint.is_none() {
-            bail!("--policy pi0 needs --checkpoint DIR (config.json + safetensors)");
+        if (self.policy == "pi0" || self.policy == "geopredict") && self.checkpoint.is_none() {
+            bail!("--policy {} needs --checkpoint DIR (config.json + safetensors)", self.policy);
+        }
+        if self.predicted_depth && self.policy != "geopredict" {
+            bail!("--predicted-depth needs --policy geopredict (only GeoPredict predicts depth)");
+        }
+        if self.predicted_depth && self.rerun == KeepRecordings::Off && self.rerun_connect.is_none() {
+            bail!("--predicted-depth only feeds recordings; use it with --rerun failures|all or --rerun-connect");
         }
         let out = self.out.clone().unwrap_or_else(|| {
             let stamp = crate::stamp::utc_iso(crate::stamp::unix_now()).replace(':', "");
@@ -222,6 +243,7 @@ impl RunArgs {
             rerun: if self.rerun_connect.is_some() && self.rerun == KeepRecordings::Failures { KeepRecordings::All } else { self.rerun },
             rerun_connect: self.rerun_connect.clone(),
             video: self.video,
+            predicted_depth: self.predicted_depth,
             out,
         })
     }
@@ -316,7 +338,7 @@ mod tests {
     fn unknown_suite_protocol_policy_are_refused() {
         assert!(args(&["--suite", "libero-100"]).unwrap_err().to_string().contains("valid: libero-spatial"));
         assert!(args(&["--suite", "libero-goal", "--protocol", "x"]).unwrap_err().to_string().contains("valid: openpi"));
-        assert!(args(&["--suite", "libero-goal", "--policy", "random"]).unwrap_err().to_string().contains("valid: zero, zero-predicting, pi0"));
+        assert!(args(&["--suite", "libero-goal", "--policy", "random"]).unwrap_err().to_string().contains("valid: zero, zero-predicting, pi0, geopredict"));
         assert!(args(&["--suite", "libero-goal", "--policy", "pi0"]).unwrap_err().to_string().contains("--checkpoint"));
     }
 

@@ -52,6 +52,12 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             geopredict_policy::rasterizer::render_file(&input, &output)?;
             Ok(ExitCode::SUCCESS)
         }
+        Some(Command::Policy(PolicyCommand::InitGeopredict { pi0_dir, out_dir, seed })) => {
+            let geo = geopredict_policy::config::GeoConfig::paper();
+            geopredict_policy::train::init_geopredict(&pi0_dir, &out_dir, &geo, seed)?;
+            println!("wrote {} (pi0 weights + GeoPredict tensors from seed {seed})", out_dir.display());
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Worker { stack, venv }) => {
             geopredict_envs::worker::run(&geopredict_envs::pyenv::PythonEnv { stack, venv })?;
             Ok(ExitCode::SUCCESS)

@@ -103,7 +103,13 @@ struct Running {
     /// Recording id (unique per attempt) and the actions of the last step request, to log.
     rec_id: u64,
     sent: Vec<Vec<f32>>,
+    /// Keypoints at this episode's earlier policy calls, oldest first (GeoPredict's history).
+    keypoint_history: Vec<Vec<[f32; 3]>>,
 }
+
+/// Past policy calls whose keypoints are kept per episode: GeoPredict reads its
+/// `history_len` (16 by default) of them; this bounds memory for any config.
+const MAX_KEYPOINT_HISTORY: usize = 256;
 
 enum Slot {
     Starting,
@@ -281,6 +287,7 @@ impl Orchestrator<'_> {
             last_eef: [0.0; 3],
             rec_id,
             sent: Vec::new(),
+            keypoint_history: Vec::new(),
         })
     }
 
@@ -292,7 +299,7 @@ impl Orchestrator<'_> {
             .map(|&i| {
                 let Slot::NeedsActions(ep, obs) = &slots[i] else { unreachable!() };
                 let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
-                policy_observation(self.protocol, obs, prompt, noise_seed(&ep.plan, ep.replans))
+                policy_observation(self.protocol, obs, prompt, noise_seed(&ep.plan, ep.replans), &ep.keypoint_history)
             })
             .collect();
         let outputs = self.policy.infer(&batch).context("policy inference failed")?;
@@ -319,6 +326,10 @@ impl Orchestrator<'_> {
                 });
             }
             ep.replans += 1;
+            ep.keypoint_history.push(batch[k].keypoints.clone());
+            if ep.keypoint_history.len() > MAX_KEYPOINT_HISTORY {
+                ep.keypoint_history.remove(0);
+            }
             slots[i] = Slot::Busy(ep);
         }
         Ok(())

@@ -27,16 +27,25 @@ pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
     match spec.policy.as_str() {
         "zero" => Ok(Box::new(ZeroPolicy::new(ZERO_POLICY_HORIZON))),
         "zero-predicting" => Ok(Box::new(ZeroPolicy::predicting(ZERO_POLICY_HORIZON))),
-        "pi0" => {
-            let dir = spec.checkpoint.as_ref().context("--policy pi0 needs --checkpoint DIR")?;
-            let policy = Pi0Policy::load_with_tokenizer(dir, spec.tokenizer.as_deref())
-                .with_context(|| format!("loading the pi0 checkpoint {}", dir.display()))?;
+        name @ ("pi0" | "geopredict") => {
+            let dir = spec.checkpoint.as_ref().with_context(|| format!("--policy {name} needs --checkpoint DIR"))?;
+            let mut policy = Pi0Policy::load_with_tokenizer(dir, spec.tokenizer.as_deref())
+                .with_context(|| format!("loading the {name} checkpoint {}", dir.display()))?;
             if policy.tokenizer.is_none() {
                 bail!(
                     "{} has no tokenizer.model or paligemma_tokenizer.model; pass --tokenizer FILE (PaliGemma's SentencePiece model)",
                     dir.display()
                 );
             }
+            match (name, policy.model.geo.is_some()) {
+                ("geopredict", false) => bail!(
+                    "{}/config.json has no `geopredict` section: it is a pi0 checkpoint; use --policy pi0, or make a GeoPredict one with `geopredict-eval policy init-geopredict`",
+                    dir.display()
+                ),
+                ("pi0", true) => bail!("{} is a GeoPredict checkpoint (config.json has a `geopredict` section); use --policy geopredict", dir.display()),
+                _ => {}
+            }
+            policy.predict_depth = spec.predicted_depth;
             Ok(Box::new(policy))
         }
         other => anyhow::bail!("unknown policy {other}"),

@@ -6,8 +6,9 @@ use geopredict_policy::{CameraGeometry, PolicyImage, PolicyObservation};
 
 use crate::protocol::{ImageTransform, Protocol, StateLayout};
 
-/// Builds the policy's view of one observation.
-pub fn policy_observation(p: &Protocol, obs: &Observation, prompt: &str, noise_seed: u64) -> PolicyObservation {
+/// Builds the policy's view of one observation; `keypoint_history` holds the keypoints of
+/// the episode's earlier policy calls.
+pub fn policy_observation(p: &Protocol, obs: &Observation, prompt: &str, noise_seed: u64, keypoint_history: &[Vec<[f32; 3]>]) -> PolicyObservation {
     let images = obs
         .cameras
         .iter()
@@ -30,7 +31,15 @@ pub fn policy_observation(p: &Protocol, obs: &Observation, prompt: &str, noise_s
         })
         .collect();
     let keypoints = obs.keypoints.iter().map(|k| k.map(|v| v as f32)).collect();
-    PolicyObservation { images, state: state(p.state, obs), prompt: prompt.to_string(), keypoints, cameras, noise_seed }
+    PolicyObservation {
+        images,
+        state: state(p.state, obs),
+        prompt: prompt.to_string(),
+        keypoints,
+        keypoint_history: keypoint_history.to_vec(),
+        cameras,
+        noise_seed,
+    }
 }
 
 /// Applies the image transform to an upright camera image. Protocols name transforms of the
@@ -274,7 +283,7 @@ mod tests {
             keypoints: [[0.0; 3]; 8],
         };
         let p = Protocol::load("openpi").unwrap();
-        let po = policy_observation(&p, &obs, "do it", 9);
+        let po = policy_observation(&p, &obs, "do it", 9, &[]);
         assert_eq!(po.state, vec![0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 0.04, -0.04]);
         assert_eq!(po.images.len(), 1);
         assert_eq!((po.images[0].key.as_str(), po.images[0].height), ("base_0_rgb", 224));

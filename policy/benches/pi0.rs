@@ -1,13 +1,16 @@
 //! Speed of one pi0 action chunk on the golden tiny config (two cameras and a LIBERO prompt, as
 //! the harness feeds it): prefix (SigLIP + LM pass filling the KV cache) and the 10 expert
 //! steps timed separately, the whole chunk through `infer` at batch 1 and 2, peak memory
-//! (VmHWM), and the paper config's FLOPs per chunk.
+//! (VmHWM), and the paper config's FLOPs per chunk. Then GeoPredict's extra inference cost on
+//! the same weights (its tensors seeded by `init_geopredict`): the paper's token grid (8 + 8
+//! track tokens, 10 x 10 x 7 spatial queries) and a 2 x 2 x 2 grid, and the cost of decoding
+//! and rendering the predicted depth of two 224 x 224 cameras when it is asked for.
 //!
 //! `cargo bench -p geopredict-policy --bench pi0` (set PI0_BENCH_ITERS to change repetitions).
 
-use geopredict_policy::config::Config;
+use geopredict_policy::config::{Config, GeoConfig};
 use geopredict_policy::tokenizer::{fixture, Tokenizer};
-use geopredict_policy::{Pi0Policy, Policy, PolicyImage, PolicyObservation};
+use geopredict_policy::{CameraGeometry, Pi0Policy, Policy, PolicyImage, PolicyObservation};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -33,14 +36,57 @@ fn obs(seed: u64) -> PolicyObservation {
         // A LIBERO-long instruction: with the small fixture vocabulary most of it falls back
         // to byte tokens, so the prompt fills the 48 text tokens as a real one would.
         prompt: "put both the alphabet soup and the tomato sauce in the basket".into(),
-        keypoints: vec![[0.0; 3]; 8],
-        cameras: vec![],
+        keypoints: (0..8).map(|k| [-0.5 + 0.05 * k as f32, 0.0, 1.1]).collect(),
+        keypoint_history: Vec::new(),
+        cameras: ["agentview", "frontview"].iter().enumerate().map(|(i, name)| camera(name, i as f32)).collect(),
         noise_seed: seed,
     }
 }
 
+/// A LIBERO-like camera 1 m in front of and 0.5 m above the table centre, looking at it.
+fn camera(name: &str, side: f32) -> CameraGeometry {
+    let (y, z) = (0.3 * side - 0.15, 1.55f32);
+    let eye = [1.0f32, y, z];
+    let f = [-1.0f32, -y, 0.9 - z]; // towards (0, 0, 0.9)
+    let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+    let fwd = f.map(|v| v / n);
+    let right = { let r = [fwd[1], -fwd[0], 0.0]; let m = (r[0] * r[0] + r[1] * r[1]).sqrt(); r.map(|v| v / m) };
+    let down = [fwd[1] * right[2] - fwd[2] * right[1], fwd[2] * right[0] - fwd[0] * right[2], fwd[0] * right[1] - fwd[1] * right[0]];
+    let mut m = [[0f32; 4]; 4];
+    for a in 0..3 {
+        m[a] = [right[a], down[a], fwd[a], eye[a]];
+    }
+    m[3][3] = 1.0;
+    CameraGeometry { name: name.into(), height: 224, width: 224, intrinsics: [[270.0, 0.0, 112.0], [0.0, 270.0, 112.0], [0.0, 0.0, 1.0]], cam_to_world: m }
+}
+
+/// Prefix and expert steps of one sample, then whole chunks via `infer` at batch 1.
+fn one_sample(policy: &mut Pi0Policy, label: &str, iters: usize) -> anyhow::Result<f64> {
+    let one = [obs(0)];
+    policy.infer(&one)?; // warm-up
+    let (mut prefix_ms, mut steps_ms, mut chunk_ms) = (Vec::new(), Vec::new(), Vec::new());
+    for _ in 0..iters {
+        let t0 = Instant::now();
+        let inputs = policy.inputs(&one)?;
+        let st = policy.model.prepare_compact(&inputs)?;
+        let t1 = Instant::now();
+        let _ = policy.model.denoise(&st, &policy.noise(&one)?)?.to_vec3::<f32>()?;
+        prefix_ms.push((t1 - t0).as_secs_f64() * 1e3);
+        steps_ms.push(t1.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        policy.infer(&one)?;
+        chunk_ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    println!("{label}: prefix {}, 10 expert steps {}, chunk via infer {}", stats(&prefix_ms), stats(&steps_ms), stats(&chunk_ms));
+    Ok(chunk_ms.iter().sum::<f64>() / chunk_ms.len() as f64)
+}
+
+fn pi0_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/pi0_tiny")
+}
+
 fn main() -> anyhow::Result<()> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/pi0_tiny");
+    let dir = pi0_dir();
     let iters: usize = std::env::var("PI0_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(10);
     let mut policy = Pi0Policy::load(&dir)?;
     policy.tokenizer = Some(Tokenizer::from_bytes(&fixture::tiny_model_bytes())?);
@@ -73,6 +119,36 @@ fn main() -> anyhow::Result<()> {
         println!("batch {b}: {} per chunk via infer ({:.1} ms per sample)", stats(&ms), mean / b as f64);
     }
     println!("peak memory (VmHWM): {:.1} MiB", vm_hwm_mib());
+
+    // GeoPredict beside pi0, same weights, same run.
+    let pi0_ms = one_sample(&mut policy, "pi0", iters)?;
+    let tmp = std::env::temp_dir().join(format!("geopredict-bench-{}", std::process::id()));
+    for (label, geo) in [
+        ("geopredict, paper grid (716 extra tokens)", GeoConfig::paper()),
+        ("geopredict, 2x2x2 grid (24 extra tokens)", GeoConfig { voxel_size: 0.2, ..GeoConfig::paper() }),
+    ] {
+        let dir = tmp.join(label.split(',').nth(1).unwrap_or("x").trim().replace(' ', "_"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&tmp)?;
+        geopredict_policy::train::init_geopredict(&pi0_dir(), &dir, &geo, 0)?;
+        let mut geo_policy = Pi0Policy::load(&dir)?;
+        geo_policy.tokenizer = Some(Tokenizer::from_bytes(&fixture::tiny_model_bytes())?);
+        let ms = one_sample(&mut geo_policy, label, iters)?;
+        println!("  extra over pi0: {:.1} ms per chunk ({:+.0} %)", ms - pi0_ms, 100.0 * (ms / pi0_ms - 1.0));
+        geo_policy.predict_depth = true;
+        let one = [obs(0)];
+        geo_policy.infer(&one)?;
+        let mut with_depth = Vec::new();
+        for _ in 0..iters.min(5) {
+            let t = Instant::now();
+            geo_policy.infer(&one)?;
+            with_depth.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let mean = with_depth.iter().sum::<f64>() / with_depth.len() as f64;
+        println!("  with --predicted-depth (2 cameras 224x224): chunk {} = +{:.1} ms", stats(&with_depth), mean - ms);
+        std::fs::remove_dir_all(&dir)?;
+    }
+    println!("peak memory (VmHWM) after GeoPredict: {:.1} MiB", vm_hwm_mib());
     let f = Config::pi0_paper().flops_per_chunk();
     let tiny = Config::from_file(&dir.join("config.json"))?.flops_per_chunk();
     println!(

@@ -103,6 +103,11 @@ impl Weights {
         self.tensors.is_empty()
     }
 
+    /// The canonically named tensors.
+    pub fn into_tensors(self) -> HashMap<String, Tensor> {
+        self.tensors
+    }
+
     pub fn into_var_builder(self, dev: &Device) -> VarBuilder<'static> {
         VarBuilder::from_backend(Box::new(self), DType::F32, dev.clone())
     }

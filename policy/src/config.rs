@@ -6,7 +6,7 @@
 //! paper-scale dims (So400m/14 + gemma_2b + gemma_300m) and [`Config::flops_per_chunk`] the
 //! cost of one action chunk.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 /// SigLIP vision tower (big_vision ViT, no pooling head).
@@ -71,6 +71,134 @@ pub struct Config {
     pub time_posemb: TimePosembConfig,
     #[serde(default = "default_image_keys")]
     pub image_keys: Vec<String>,
+    /// GeoPredict's extra tokens and heads; absent: plain pi0.
+    #[serde(default)]
+    pub geopredict: Option<GeoConfig>,
+}
+
+/// GeoPredict (paper Sec. 3): history track tokens, future track queries, spatial queries and
+/// the training-only voxel decoder. Lengths in metres, world frame.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+pub struct GeoConfig {
+    /// K tracked keypoints (LIBERO: 7 arm joints + end effector).
+    #[serde(default = "default_keypoints")]
+    pub num_keypoints: usize,
+    /// Past positions per keypoint the track encoder reads, oldest first.
+    #[serde(default = "default_history_len")]
+    pub history_len: usize,
+    /// Hidden width of the track encoder's point MLP and the track decoder.
+    #[serde(default = "default_track_hidden")]
+    pub track_hidden: usize,
+    /// Lower corner of the workspace box.
+    #[serde(default = "default_workspace_min")]
+    pub workspace_min: [f32; 3],
+    /// Workspace extent (paper: 1.6 x 1.6 x 1.0 m).
+    #[serde(default = "default_workspace_size")]
+    pub workspace_size: [f32; 3],
+    /// Fine voxel edge v (paper: 0.04 m).
+    #[serde(default = "default_voxel")]
+    pub voxel_size: f32,
+    /// Coarse grid = fine grid / downsample per axis (paper: 4; a power of two).
+    #[serde(default = "default_downsample")]
+    pub downsample: usize,
+    /// C': voxel feature width of the decoder (paper: 256).
+    #[serde(default = "default_decoder_dim")]
+    pub decoder_dim: usize,
+    /// N_G: Gaussians per fine voxel (paper: 4).
+    #[serde(default = "default_gaussians_per_voxel")]
+    pub gaussians_per_voxel: usize,
+    /// N_G': extra Gaussians per voxel holding a predicted keypoint (paper: 64).
+    #[serde(default = "default_refine_gaussians")]
+    pub refine_gaussians: usize,
+    #[serde(default)]
+    pub loss_weights: LossWeights,
+}
+
+/// lambda_1..3 of L_total (paper: all 1.0).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
+pub struct LossWeights {
+    pub action: f32,
+    pub track: f32,
+    pub depth: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self { action: 1.0, track: 1.0, depth: 1.0 }
+    }
+}
+
+fn default_keypoints() -> usize {
+    8
+}
+fn default_history_len() -> usize {
+    16
+}
+fn default_track_hidden() -> usize {
+    256
+}
+fn default_workspace_min() -> [f32; 3] {
+    // LIBERO world frame: table top at z ~ 0.9 m, robot base at x ~ -0.66 m.
+    [-0.8, -0.8, 0.8]
+}
+fn default_workspace_size() -> [f32; 3] {
+    [1.6, 1.6, 1.0]
+}
+fn default_voxel() -> f32 {
+    0.04
+}
+fn default_downsample() -> usize {
+    4
+}
+fn default_decoder_dim() -> usize {
+    256
+}
+fn default_gaussians_per_voxel() -> usize {
+    4
+}
+fn default_refine_gaussians() -> usize {
+    64
+}
+
+impl GeoConfig {
+    /// The paper's LIBERO/RoboCasa settings (Implementation Details).
+    pub fn paper() -> Self {
+        serde_json::from_str("{}").expect("defaults")
+    }
+
+    /// Fine voxels per axis: workspace / v, rounded (paper: 40 x 40 x 25).
+    pub fn fine_dims(&self) -> [usize; 3] {
+        self.workspace_size.map(|s| (s / self.voxel_size).round() as usize)
+    }
+
+    /// Coarse grid per axis, `ceil(fine / downsample)` (paper: 10 x 10 x 7). Where the fine
+    /// count does not divide (paper z: 25 / 4), the decoder upsamples to `coarse * downsample`
+    /// (28) and keeps the lowest `fine` layers (25): the coarse grid covers 1.12 m in z and
+    /// the top 0.12 m it decodes is cropped, so Gaussians cover exactly the workspace.
+    pub fn coarse_dims(&self) -> [usize; 3] {
+        self.fine_dims().map(|f| f.div_ceil(self.downsample))
+    }
+
+    pub fn num_spatial_tokens(&self) -> usize {
+        self.coarse_dims().iter().product()
+    }
+
+    pub fn num_fine_voxels(&self) -> usize {
+        self.fine_dims().iter().product()
+    }
+
+    /// Tokens GeoPredict adds to the prefix: K history + K future track + spatial queries.
+    pub fn extra_tokens(&self) -> usize {
+        2 * self.num_keypoints + self.num_spatial_tokens()
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.num_keypoints > 0 && self.history_len > 0, "geopredict: num_keypoints and history_len must be > 0");
+        anyhow::ensure!(self.voxel_size > 0.0, "geopredict: voxel_size must be > 0");
+        anyhow::ensure!(self.downsample.is_power_of_two(), "geopredict: downsample must be a power of two (the decoder upsamples by 2 per stage)");
+        anyhow::ensure!(self.fine_dims().iter().all(|&f| f > 0), "geopredict: workspace smaller than one voxel");
+        Ok(())
+    }
 }
 
 fn default_eps() -> f64 {
@@ -123,6 +251,10 @@ impl Config {
         anyhow::ensure!(self.vision.image_size.is_multiple_of(self.vision.patch_size), "image_size % patch_size != 0");
         anyhow::ensure!(self.action_expert.width.is_multiple_of(2), "time embedding needs an even expert width");
         anyhow::ensure!(lm.vocab_size > 0, "paligemma_lm.vocab_size missing");
+        if let Some(geo) = &self.geopredict {
+            geo.validate()?;
+            anyhow::ensure!(lm.width.is_multiple_of(2), "geopredict: sinusoidal encodings need an even LM width");
+        }
         Ok(())
     }
 
@@ -169,6 +301,7 @@ impl Config {
             num_denoising_steps: 10,
             time_posemb: TimePosembConfig::default(),
             image_keys: default_image_keys(),
+            geopredict: None,
         }
     }
 
@@ -247,6 +380,16 @@ mod tests {
         assert_eq!(cfg.prefix_len(), 816);
         assert_eq!(cfg.suffix_len(), 51);
         assert!(cfg.flops_per_chunk().total() < Config::pi0_paper().flops_per_chunk().total() / 100.0);
+    }
+
+    #[test]
+    fn paper_geopredict_grid_is_40x40x25_fine_and_10x10x7_coarse() {
+        let g = GeoConfig::paper();
+        assert_eq!(g.fine_dims(), [40, 40, 25]);
+        assert_eq!(g.coarse_dims(), [10, 10, 7]);
+        assert_eq!(g.num_fine_voxels() * g.gaussians_per_voxel, 160_000);
+        assert_eq!(g.extra_tokens(), 16 + 700);
+        g.validate().unwrap();
     }
 
     #[test]

@@ -168,18 +168,22 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 }
 
-/// GELU (tanh approximation) of an f32 tensor; other devices fall back to candle's.
+/// GELU (tanh approximation) of an f32 tensor; other devices, and tensors that need a
+/// gradient (the fused kernel records none), use candle's.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !x.track_op() {
         x.contiguous()?.apply_op1_no_bwd(&GeluTanh)
     } else {
         x.gelu()
     }
 }
 
-/// Softmax over the last dim of an f32 tensor; other devices fall back to candle's.
+/// Softmax over the last dim of an f32 tensor; other devices fall back to candle's, and
+/// tensors that need a gradient to candle's differentiable softmax.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+    if x.track_op() {
+        candle_nn::ops::softmax(x, candle_core::D::Minus1)
+    } else if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
         x.contiguous()?.apply_op1_no_bwd(&SoftmaxLastDim)
     } else {
         candle_nn::ops::softmax_last_dim(x)

@@ -56,7 +56,21 @@ impl Rope {
 
     /// `x`: `[B, L, H, D]`, rotate-half layout (first half pairs with second half).
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        if x.track_op() {
+            return self.apply_differentiable(x);
+        }
         candle_nn::rotary_emb::rope_thd(&x.contiguous()?, &self.cos, &self.sin)
+    }
+
+    /// The same rotation as tensor ops (candle's `rope_thd` records no backward).
+    fn apply_differentiable(&self, x: &Tensor) -> Result<Tensor> {
+        let half = x.dim(3)? / 2;
+        let (x1, x2) = (x.narrow(3, 0, half)?, x.narrow(3, half, half)?);
+        let cos = self.cos.unsqueeze(2)?;
+        let sin = self.sin.unsqueeze(2)?;
+        let r1 = (x1.broadcast_mul(&cos)? - x2.broadcast_mul(&sin)?)?;
+        let r2 = (x1.broadcast_mul(&sin)? + x2.broadcast_mul(&cos)?)?;
+        Tensor::cat(&[r1, r2], 3)
     }
 }
 
@@ -286,6 +300,15 @@ mod tests {
         let err = (p.prefix.unwrap() - joint.prefix.unwrap()).unwrap().abs().unwrap().max_all().unwrap();
         assert!(err.to_scalar::<f32>().unwrap() < 1e-5);
         assert_eq!(p.cache.unwrap().k[0].dims(), &[b, lp, 1, 8]);
+    }
+
+    #[test]
+    fn differentiable_rope_equals_the_fused_kernel() {
+        let dev = Device::Cpu;
+        let rope = Rope::new(&[vec![0, 3, 7], vec![1, 2, 40]], 8, 10_000.0, &dev).unwrap();
+        let x = Tensor::randn(0f32, 1., (2, 3, 2, 8), &dev).unwrap();
+        let err = (rope.apply(&x).unwrap() - rope.apply_differentiable(&x).unwrap()).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(err.to_scalar::<f32>().unwrap() < 1e-6);
     }
 
     #[test]

@@ -123,6 +123,7 @@ pub fn run(dir: &Path) -> anyhow::Result<GoldenReport> {
         tokens: io.tokens("tokenized_prompt")?,
         token_mask: io.rows("tokenized_prompt_mask")?,
         state: io.f32("state")?,
+        keypoint_history: None,
     };
     let noise = io.f32("noise")?;
     let b = noise.dim(0)?;
@@ -142,8 +143,17 @@ pub fn run(dir: &Path) -> anyhow::Result<GoldenReport> {
 
     let st = model.prepare_from_prefix(&prefix, &inputs.state)?;
     push("prefix_out", max_abs_valid(&st.prefix_out, &io.f32("prefix_out")?, &prefix.valid)?);
-    push("kv_cache_k", max_abs(&Tensor::stack(&st.cache.k, 0)?, &io.f32("kv_cache_k")?)?);
-    push("kv_cache_v", max_abs(&Tensor::stack(&st.cache.v, 0)?, &io.f32("kv_cache_v")?)?);
+    // Our cache holds the state token's K/V after the prefix's; openpi's holds the prefix only.
+    // Pad tokens' K/V are not compared: a pad query attends nothing, so its row averages over
+    // every key of its pass (which here includes the state token), and no valid token reads it.
+    let lp = prefix.embs.dim(1)?;
+    let by_token = |kv: &[Tensor]| -> anyhow::Result<Tensor> {
+        // [layers, B, L, kv, d] -> [B, L, layers, kv, d]
+        Ok(Tensor::stack(&kv.iter().map(|t| t.narrow(1, 0, lp)).collect::<candle_core::Result<Vec<_>>>()?, 0)?.permute((1, 2, 0, 3, 4))?)
+    };
+    let golden_kv = |name: &str| -> anyhow::Result<Tensor> { Ok(io.f32(name)?.permute((1, 2, 0, 3, 4))?) };
+    push("kv_cache_k", max_abs_valid(&by_token(&st.cache.k)?, &golden_kv("kv_cache_k")?, &prefix.valid)?);
+    push("kv_cache_v", max_abs_valid(&by_token(&st.cache.v)?, &golden_kv("kv_cache_v")?, &prefix.valid)?);
     let suffix = model.embed_suffix(&inputs.state, &noise, &vec![1.0; b])?;
     push("suffix_embs_t1", max_abs(&suffix, &io.f32("suffix_embs_t1")?)?);
     push("v_t_at_t1", max_abs(&model.velocity(&st, &noise, 1.0)?, &io.f32("v_t_at_t1")?)?);

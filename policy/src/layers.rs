@@ -79,7 +79,35 @@ impl RmsNorm {
 
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // candle's fused rms_norm records no backward; training passes take the slow one.
+        if x.track_op() || self.scale.track_op() {
+            return candle_nn::ops::rms_norm_slow(x, &self.scale, self.eps);
+        }
         candle_nn::ops::rms_norm(&x.contiguous()?, &self.scale, self.eps)
+    }
+}
+
+/// LayerNorm with weight and bias (SigLIP). Own type because `candle_nn::LayerNorm` takes
+/// the fused kernel, which records no backward, even when a gradient is needed.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f32,
+}
+
+impl LayerNorm {
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { weight: vb.get(dim, "weight")?, bias: vb.get(dim, "bias")?, eps: eps as f32 })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.track_op() || self.weight.track_op() {
+            return candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps);
+        }
+        candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps)
     }
 }
 
@@ -101,14 +129,15 @@ pub const FUSED_MAX_HEAD_DIM: usize = 32;
 /// experts) reach ~10 GFLOP/s, and the fused kernel is 1.7x faster there; from 64 up (SigLIP)
 /// the GEMMs win. Elsewhere it runs [`attention_tensors`].
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    if q.device().is_cpu() && q.dtype() == DType::F32 && q.dim(3)? <= FUSED_MAX_HEAD_DIM {
+    let training = q.track_op() || k.track_op() || v.track_op();
+    if !training && q.device().is_cpu() && q.dtype() == DType::F32 && q.dim(3)? <= FUSED_MAX_HEAD_DIM {
         return crate::fastmath::attention(q, k, v, bias);
     }
     attention_tensors(q, k, v, bias)
 }
 
 /// [`attention`] as candle tensor ops (any device; the reference the fused kernel is tested
-/// against).
+/// against; differentiable, so training passes use it).
 pub fn attention_tensors(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let (b, lq, h, d) = q.dims4()?;
     let (_, lk, g, _) = k.dims4()?;
@@ -128,7 +157,7 @@ pub fn attention_tensors(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tenso
         None => logits,
     };
     debug_assert_eq!(logits.dtype(), DType::F32);
-    let probs = candle_nn::ops::softmax_last_dim(&logits)?.reshape((b * g, lq * hg, lk))?;
+    let probs = crate::fastmath::softmax_last_dim(&logits)?.reshape((b * g, lq * hg, lk))?;
     let out = probs.matmul(&v)?; // [B*G, Lq*Hg, D]
     if g == 1 {
         out.reshape((b, lq, h * d))

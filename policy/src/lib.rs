@@ -10,6 +10,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod fastmath;
 pub mod gemma;
+pub mod geopredict;
 pub mod golden;
 pub mod layers;
 pub mod masks;
@@ -17,8 +18,12 @@ pub mod pi0;
 mod policy;
 pub mod preprocess;
 pub mod rasterizer;
+pub mod render_op;
 pub mod siglip;
+pub mod spatial;
 pub mod tokenizer;
+pub mod track;
+pub mod train;
 mod zero;
 
 pub use policy::{noise_for_seed, Pi0Policy, ROBOT_ACTION_DIM};
@@ -45,6 +50,9 @@ pub struct PolicyObservation {
     pub prompt: String,
     /// The 8 keypoints (7 arm joints + end effector) in world metres, now.
     pub keypoints: Vec<[f32; 3]>,
+    /// The keypoints at this episode's earlier policy calls, oldest first (empty at the first
+    /// call); GeoPredict's track encoder reads them.
+    pub keypoint_history: Vec<Vec<[f32; 3]>>,
     /// Geometry of the env cameras, for policies that predict what a camera will see.
     pub cameras: Vec<CameraGeometry>,
     /// Seed for this request's sampling noise. The harness derives it from (episode, replan

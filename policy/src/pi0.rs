@@ -2,15 +2,20 @@
 //! form the suffix, the joint Gemma runs over both, and `action_out_proj` reads the velocity.
 //!
 //! * [`Pi0::embed_prefix`] / [`Pi0::embed_suffix`] build tokens and masks as openpi does.
-//! * [`Pi0::prepare`] runs the prefix once and keeps its per-layer K/V ([`PrefixState`]);
-//!   [`Pi0::velocity`] runs only the expert on the 51 suffix tokens against that cache, and
-//!   [`Pi0::denoise`] is the 10-step Euler sampler from t = 1 (noise) to t = 0 (actions).
+//! * [`Pi0::prepare`] runs the prefix and the state token once and keeps their per-layer K/V
+//!   ([`PrefixState`]); [`Pi0::velocity`] runs only the expert on the H action tokens against
+//!   that cache, and [`Pi0::denoise`] is the 10-step Euler sampler from t = 1 (noise) to t = 0.
+//!   The state token sees only the prefix and itself, so caching it changes no result.
 //! * [`Pi0::compute_loss`] is the flow-matching training loss (prefix + suffix in one pass).
+//! * With `Config::geopredict` set the model is GeoPredict: [`GeoHeads`] add history tokens
+//!   and future track + spatial queries as blocks 2 and 3 of the prefix, and
+//!   [`Pi0::geo_loss`] adds L_track and L_depth. Without it the model is exactly pi0.
 
 use crate::config::Config;
 use crate::gemma::{JointGemma, KvCache, Rope};
+use crate::geopredict::{total_loss, GeoHeads, GeoLayout, GeoLoss, GeoTargets};
 use crate::layers::Lin;
-use crate::masks::{attn_bias, positions};
+use crate::masks::{attn_bias, attn_mask, positions};
 use crate::siglip::VisionModel;
 use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
@@ -28,6 +33,9 @@ pub struct Pi0Inputs {
     pub token_mask: Vec<Vec<bool>>,
     /// `[B, action_dim]` normalised, zero-padded state.
     pub state: Tensor,
+    /// GeoPredict only: `[B, K, history_len, 3]` past keypoint positions (world metres,
+    /// oldest first).
+    pub keypoint_history: Option<Tensor>,
 }
 
 /// Prefix tokens and masks.
@@ -39,15 +47,17 @@ pub struct Prefix {
     pub embs: Tensor,
     /// `[B][Lp]` pad mask.
     pub valid: Vec<Vec<bool>>,
-    /// `[Lp]` autoregressive mask (all false).
+    /// `[Lp]` autoregressive mask: true opens a new block (pi0: all false).
     pub ar: Vec<bool>,
+    /// GeoPredict's tokens, when appended.
+    pub geo: Option<GeoLayout>,
 }
 
 impl Prefix {
     /// Keeps only valid tokens, left-aligned; examples with fewer are padded with invalid copies
     /// of their first token. Only valid for an all-false (bidirectional) prefix ar mask.
     pub fn compact(&self) -> Result<Prefix> {
-        assert!(self.ar.iter().all(|&a| !a), "compaction needs a bidirectional prefix");
+        assert!(self.ar.iter().all(|&a| !a) && self.geo.is_none(), "compaction needs a bidirectional prefix");
         let keep: Vec<Vec<u32>> =
             self.valid.iter().map(|row| (0..row.len() as u32).filter(|&i| row[i as usize]).collect()).collect();
         let n = keep.iter().map(|k| k.len()).max().unwrap_or(0).max(1);
@@ -60,17 +70,31 @@ impl Prefix {
             rows.push(self.embs.get(b)?.index_select(&idx, 0)?);
             valid.push((0..n).map(|i| i < k.len()).collect());
         }
-        Ok(Prefix { img_tokens: self.img_tokens.clone(), embs: Tensor::stack(&rows, 0)?, valid, ar: vec![false; n] })
+        Ok(Prefix { img_tokens: self.img_tokens.clone(), embs: Tensor::stack(&rows, 0)?, valid, ar: vec![false; n], geo: None })
+    }
+
+    /// Appends a block of always-valid tokens `[B, n, W]` (its first token opens the block).
+    fn push_block(&mut self, tokens: &Tensor) -> Result<()> {
+        let n = tokens.dim(1)?;
+        self.embs = Tensor::cat(&[&self.embs, tokens], 1)?;
+        for row in &mut self.valid {
+            row.extend(std::iter::repeat_n(true, n));
+        }
+        self.ar.push(true);
+        self.ar.extend(std::iter::repeat_n(false, n - 1));
+        Ok(())
     }
 }
 
-/// What the denoising steps reuse: the prefix K/V cache and the suffix masks/RoPE.
+/// What the denoising steps reuse: the K/V cache of the prefix and the state token, and the
+/// action tokens' masks/RoPE.
 pub struct PrefixState {
+    /// Final-normed prefix-stream output `[B, Lp, W_lm]`.
     pub prefix_out: Tensor,
     pub cache: KvCache,
-    state: Tensor,
-    suffix_rope: Rope,
-    suffix_bias: Option<Tensor>,
+    action_rope: Rope,
+    action_bias: Option<Tensor>,
+    pub geo: Option<GeoLayout>,
 }
 
 pub struct LossOutput {
@@ -79,6 +103,9 @@ pub struct LossOutput {
     pub elementwise: Tensor,
     /// Mean over the action dim, `[B, H]` (what openpi's `compute_loss` returns).
     pub loss: Tensor,
+    /// Final-normed prefix-stream output (GeoPredict's heads read it).
+    pub prefix_out: Tensor,
+    pub geo: Option<GeoLayout>,
 }
 
 pub struct Pi0 {
@@ -91,6 +118,7 @@ pub struct Pi0 {
     action_time_mlp_in: Lin,
     action_time_mlp_out: Lin,
     action_out_proj: Lin,
+    pub geo: Option<GeoHeads>,
     device: Device,
 }
 
@@ -136,6 +164,10 @@ impl Pi0 {
             action_time_mlp_in: Lin::new(2 * we, we, true, vb.pp("action_time_mlp_in"))?,
             action_time_mlp_out: Lin::new(we, we, true, vb.pp("action_time_mlp_out"))?,
             action_out_proj: Lin::new(we, ad, true, vb.pp("action_out_proj"))?,
+            geo: match &cfg.geopredict {
+                Some(g) => Some(GeoHeads::new(g, wl, cfg.paligemma_lm.num_heads, cfg.action_horizon, vb.pp("geopredict"))?),
+                None => None,
+            },
             device: vb.device().clone(),
         })
     }
@@ -159,8 +191,23 @@ impl Pi0 {
         (0..images.len()).map(|c| tokens.narrow(0, c * b, b)).collect()
     }
 
+    /// All prefix-stream tokens: images + text, then GeoPredict's blocks 2 and 3 if enabled.
     pub fn embed_prefix(&self, inp: &Pi0Inputs) -> Result<Prefix> {
-        self.embed_prefix_with(inp, false)
+        self.with_geo_blocks(self.embed_prefix_with(inp, false)?, inp)
+    }
+
+    fn with_geo_blocks(&self, mut prefix: Prefix, inp: &Pi0Inputs) -> Result<Prefix> {
+        let Some(geo) = &self.geo else { return Ok(prefix) };
+        let history = inp
+            .keypoint_history
+            .as_ref()
+            .ok_or_else(|| candle_core::Error::Msg("GeoPredict needs keypoint_history in its inputs".into()))?;
+        let (hist, queries) = geo.blocks(history)?;
+        let start = prefix.embs.dim(1)?;
+        prefix.push_block(&hist)?;
+        prefix.push_block(&queries)?;
+        prefix.geo = Some(GeoLayout { start, keypoints: geo.cfg.num_keypoints, spatial: geo.cfg.num_spatial_tokens() });
+        Ok(prefix)
     }
 
     /// `skip_masked`: a camera masked in every example of the batch gets zero tokens instead of
@@ -190,7 +237,7 @@ impl Pi0 {
             })
             .collect();
         let ar = vec![false; embs.dim(1)?];
-        Ok(Prefix { img_tokens, embs, valid, ar })
+        Ok(Prefix { img_tokens, embs, valid, ar, geo: None })
     }
 
     /// Inference-only fast path of [`Pi0::prepare`]: skips SigLIP on cameras missing from the
@@ -198,24 +245,32 @@ impl Pi0 {
     /// Masked keys get exactly zero attention weight and positions are `cumsum(valid) - 1`, so
     /// the valid tokens' positions and all outputs are unchanged, at a fraction of the cost.
     pub fn prepare_compact(&self, inp: &Pi0Inputs) -> Result<PrefixState> {
-        let prefix = self.embed_prefix_with(inp, true)?.compact()?;
+        let prefix = self.with_geo_blocks(self.embed_prefix_with(inp, true)?.compact()?, inp)?;
         self.prepare_from_prefix(&prefix, &inp.state)
     }
 
     /// Suffix tokens `[B, 1 + H, W_ex]`: state token, then action tokens mixed with the time
     /// embedding. `t` holds one time per example.
     pub fn embed_suffix(&self, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Tensor> {
+        Tensor::cat(&[&self.state_token(state)?, &self.embed_actions(x_t, t)?], 1)
+    }
+
+    /// `[B, 1, W_ex]`.
+    fn state_token(&self, state: &Tensor) -> Result<Tensor> {
+        self.state_proj.forward(state)?.unsqueeze(1)
+    }
+
+    /// Action tokens `[B, H, W_ex]`: noisy actions mixed with the time embedding.
+    fn embed_actions(&self, x_t: &Tensor, t: &[f32]) -> Result<Tensor> {
         let we = self.cfg.action_expert.width;
         let (b, h, _) = x_t.dims3()?;
-        let state_tok = self.state_proj.forward(state)?.unsqueeze(1)?;
         let tp = &self.cfg.time_posemb;
         let temb = posemb_sincos(t, we, tp.min_period, tp.max_period);
         let temb = Tensor::from_vec(temb, (b, 1, we), &self.device)?.broadcast_as((b, h, we))?;
         let act = self.action_in_proj.forward(x_t)?;
         let mixed = Tensor::cat(&[&act, &temb], D::Minus1)?;
         let mixed = self.action_time_mlp_in.forward(&mixed)?.silu()?;
-        let mixed = self.action_time_mlp_out.forward(&mixed)?;
-        Tensor::cat(&[&state_tok, &mixed], 1)
+        self.action_time_mlp_out.forward(&mixed)
     }
 
     /// Suffix ar mask: the state token and the first action token each open a new block.
@@ -233,18 +288,16 @@ impl Pi0 {
         (valid, ar)
     }
 
+    /// The attention mask over the whole sequence (prefix stream, state, actions), `[B][L][L]`:
+    /// the rule every pass (cached or joint) slices its bias from.
+    pub fn sequence_mask(&self, prefix: &Prefix) -> Vec<Vec<Vec<bool>>> {
+        let (valid, ar) = self.full_masks(prefix);
+        attn_mask(&valid, &ar, 0..valid[0].len())
+    }
+
     fn rope(&self, positions: &[Vec<i64>]) -> Result<Rope> {
         let g = &self.cfg.paligemma_lm;
         Rope::new(positions, g.head_dim, g.rope_max_wavelength, &self.device)
-    }
-
-    /// Prefix-only pass through the LM: final-normed output and the per-layer K/V cache.
-    pub fn prefix_forward(&self, prefix: &Prefix) -> Result<(Tensor, KvCache)> {
-        let lp = prefix.embs.dim(1)?;
-        let rope = self.rope(&positions(&prefix.valid))?;
-        let bias = attn_bias(&prefix.valid, &prefix.ar, 0..lp, &self.device)?;
-        let out = self.gemma.forward(Some(&prefix.embs), None, &rope, bias.as_ref(), None, true)?;
-        Ok((out.prefix.expect("prefix output"), out.cache.expect("kv cache")))
     }
 
     /// Embeds and runs the prefix once, and builds the suffix RoPE/mask used by every step.
@@ -253,26 +306,41 @@ impl Pi0 {
         self.prepare_from_prefix(&prefix, &inp.state)
     }
 
+    /// One pass over the prefix stream and the state token (blocks 1-4), keeping their K/V for
+    /// the denoising steps, which then run the H action tokens alone.
     pub fn prepare_from_prefix(&self, prefix: &Prefix, state: &Tensor) -> Result<PrefixState> {
-        let (prefix_out, cache) = self.prefix_forward(prefix)?;
         let lp = prefix.embs.dim(1)?;
         let (valid, ar) = self.full_masks(prefix);
-        let pos: Vec<Vec<i64>> = positions(&valid).into_iter().map(|p| p[lp..].to_vec()).collect();
+        let pos = positions(&valid);
+        let head: Vec<Vec<i64>> = pos.iter().map(|p| p[..=lp].to_vec()).collect();
+        let tail: Vec<Vec<i64>> = pos.iter().map(|p| p[lp + 1..].to_vec()).collect();
+        let bias = attn_bias(&valid, &ar, 0..lp + 1, &self.device)?;
+        let state_tok = self.state_token(state)?;
+        let out = self.gemma.forward(Some(&prefix.embs), Some(&state_tok), &self.rope(&head)?, bias.as_ref(), None, true)?;
         Ok(PrefixState {
-            prefix_out,
-            cache,
-            state: state.clone(),
-            suffix_rope: self.rope(&pos)?,
-            suffix_bias: attn_bias(&valid, &ar, lp..lp + self.cfg.suffix_len(), &self.device)?,
+            prefix_out: out.prefix.expect("prefix output"),
+            cache: out.cache.expect("kv cache"),
+            action_rope: self.rope(&tail)?,
+            action_bias: attn_bias(&valid, &ar, lp + 1..lp + self.cfg.suffix_len(), &self.device)?,
+            geo: prefix.geo,
         })
     }
 
-    /// One expert pass at time `t` against the cached prefix: velocity `[B, H, action_dim]`.
+    /// One expert pass at time `t` against the cache: velocity `[B, H, action_dim]`.
     pub fn velocity(&self, st: &PrefixState, x_t: &Tensor, t: f32) -> Result<Tensor> {
         let b = x_t.dim(0)?;
-        let suffix = self.embed_suffix(&st.state, x_t, &vec![t; b])?;
-        let out = self.gemma.forward(None, Some(&suffix), &st.suffix_rope, st.suffix_bias.as_ref(), Some(&st.cache), false)?;
+        let actions = self.embed_actions(x_t, &vec![t; b])?;
+        let out = self.gemma.forward(None, Some(&actions), &st.action_rope, st.action_bias.as_ref(), Some(&st.cache), false)?;
         self.action_head(&out.suffix.expect("suffix output"))
+    }
+
+    /// GeoPredict's predicted keypoint tracks `[B, K, H+1, 3]` from a prepared chunk (cheap:
+    /// one small MLP); `None` for plain pi0.
+    pub fn predicted_tracks(&self, st: &PrefixState) -> Result<Option<Tensor>> {
+        match (&self.geo, &st.geo) {
+            (Some(geo), Some(layout)) => geo.tracks(&st.prefix_out, layout).map(Some),
+            _ => Ok(None),
+        }
     }
 
     fn action_head(&self, suffix_out: &Tensor) -> Result<Tensor> {
@@ -316,13 +384,125 @@ impl Pi0 {
         let v_t = self.action_head(&out.suffix.expect("suffix output"))?;
         let elementwise = (&v_t - &u_t)?.sqr()?;
         let loss = elementwise.mean(D::Minus1)?;
-        Ok(LossOutput { v_t, elementwise, loss })
+        Ok(LossOutput { v_t, elementwise, loss, prefix_out: out.prefix.expect("prefix output"), geo: prefix.geo })
+    }
+
+    /// GeoPredict's `L_total`: the flow-matching loss (mean over batch, horizon and action
+    /// dims) plus `L_track` and `L_depth` from the same joint pass.
+    pub fn geo_loss(&self, inp: &Pi0Inputs, noise: &Tensor, actions: &Tensor, time: &[f32], targets: &GeoTargets) -> Result<GeoLoss> {
+        let geo = self.geo.as_ref().ok_or_else(|| candle_core::Error::Msg("geo_loss needs a GeoPredict config".into()))?;
+        let out = self.compute_loss(inp, noise, actions, time)?;
+        let layout = out.geo.expect("GeoPredict prefix");
+        let (track, depth) = geo.losses(&out.prefix_out, &layout, targets)?;
+        total_loss(&geo.cfg.loss_weights, out.loss.mean_all()?, track, depth)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::{GemmaConfig, GeoConfig, VisionConfig};
+    use candle_core::DType;
+    use candle_nn::VarMap;
+
+    /// 4 image patches, 3 text tokens, K = 2 keypoints, 2 spatial tokens, H = 2.
+    fn tiny_geo() -> Config {
+        let gemma = |width| GemmaConfig { width, depth: 2, mlp_dim: 16, num_heads: 2, num_kv_heads: 1, head_dim: 4, vocab_size: 10, rms_norm_eps: 1e-6, rope_max_wavelength: 10_000.0 };
+        Config {
+            vision: VisionConfig { width: 8, depth: 1, num_heads: 2, mlp_dim: 16, patch_size: 4, image_size: 8, layer_norm_eps: 1e-6 },
+            paligemma_lm: gemma(12),
+            action_expert: gemma(8),
+            action_dim: 4,
+            action_horizon: 2,
+            max_token_len: 3,
+            num_denoising_steps: 2,
+            time_posemb: Default::default(),
+            image_keys: vec!["base_0_rgb".into()],
+            geopredict: Some(GeoConfig {
+                num_keypoints: 2,
+                history_len: 3,
+                track_hidden: 8,
+                workspace_size: [1.6, 0.8, 0.8],
+                voxel_size: 0.2,
+                decoder_dim: 4,
+                refine_gaussians: 2,
+                ..GeoConfig::paper()
+            }),
+        }
+    }
+
+    fn random_model(cfg: &Config) -> Pi0 {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        Pi0::new(cfg, vb.clone()).unwrap();
+        for var in vm.all_vars() {
+            var.set(&Tensor::randn(0f32, 0.3, var.shape(), &dev).unwrap()).unwrap();
+        }
+        // Loaded, not trained: plain tensors, so the fast inference kernels run.
+        let tensors: std::collections::HashMap<String, Tensor> =
+            vm.data().lock().unwrap().iter().map(|(n, v)| (n.clone(), v.as_tensor().detach())).collect();
+        Pi0::new(cfg, VarBuilder::from_tensors(tensors, DType::F32, &dev)).unwrap()
+    }
+
+    fn inputs(cfg: &Config) -> Pi0Inputs {
+        let dev = Device::Cpu;
+        Pi0Inputs {
+            images: vec![Tensor::randn(0f32, 0.5, (1, 8, 8, 3), &dev).unwrap()],
+            image_masks: vec![vec![true]],
+            tokens: Tensor::new(&[[3u32, 5, 0]], &dev).unwrap(),
+            token_mask: vec![vec![true, true, false]],
+            state: Tensor::randn(0f32, 1., (1, cfg.action_dim), &dev).unwrap(),
+            keypoint_history: Some((Tensor::randn(0f32, 0.2, (1, 2, 3, 3), &dev).unwrap() + 1.0).unwrap()),
+        }
+    }
+
+    #[test]
+    fn five_block_mask_is_bidirectional_inside_blocks_and_causal_across() {
+        let cfg = tiny_geo();
+        assert_eq!(cfg.geopredict.as_ref().unwrap().num_spatial_tokens(), 2);
+        let model = random_model(&cfg);
+        let prefix = model.embed_prefix(&inputs(&cfg)).unwrap();
+        // images 4 + text 3 | history 2 | future 2 + spatial 2 | state | actions 2
+        let block: Vec<usize> = [(0, 7), (1, 2), (2, 4), (3, 1), (4, 2)].iter().flat_map(|&(b, n)| std::iter::repeat_n(b, n)).collect();
+        let mut valid = vec![true; block.len()];
+        valid[6] = false; // the padded text token
+        let mask = &model.sequence_mask(&prefix)[0];
+        assert_eq!(mask.len(), 16);
+        for i in 0..16 {
+            for j in 0..16 {
+                let want = valid[i] && valid[j] && block[j] <= block[i];
+                assert_eq!(mask[i][j], want, "query {i} (block {}) key {j} (block {})", block[i], block[j]);
+            }
+        }
+        assert_eq!(prefix.geo, Some(GeoLayout { start: 7, keypoints: 2, spatial: 2 }));
+    }
+
+    #[test]
+    fn cached_chunk_equals_the_joint_pass_with_geopredict_tokens() {
+        let cfg = tiny_geo();
+        let model = random_model(&cfg);
+        let inp = inputs(&cfg);
+        let dev = Device::Cpu;
+        let noise = Tensor::randn(0f32, 1., (1, 2, 4), &dev).unwrap();
+        let actions = Tensor::randn(0f32, 1., (1, 2, 4), &dev).unwrap();
+        let t = 0.3f32;
+        let joint = model.compute_loss(&inp, &noise, &actions, &[t]).unwrap();
+        let x_t = ((&noise * t as f64).unwrap() + (&actions * (1.0 - t) as f64).unwrap()).unwrap();
+        for st in [model.prepare(&inp).unwrap(), model.prepare_compact(&inp).unwrap()] {
+            let v = model.velocity(&st, &x_t, t).unwrap();
+            let err = (v - &joint.v_t).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-5, "cached velocity differs from the joint pass by {err}");
+            let tracks = model.predicted_tracks(&st).unwrap().unwrap();
+            assert_eq!(tracks.dims(), &[1, 2, 3, 3]);
+        }
+        // The history changes the actions: it is read.
+        let mut moved = inp.clone();
+        moved.keypoint_history = Some((inp.keypoint_history.as_ref().unwrap() + 0.5).unwrap());
+        let v2 = model.velocity(&model.prepare(&moved).unwrap(), &x_t, t).unwrap();
+        let d = (v2 - &joint.v_t).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d > 1e-4);
+    }
 
     #[test]
     fn time_embedding_is_sin_then_cos_with_log_spaced_periods() {

@@ -9,7 +9,7 @@ use crate::config::Config;
 use crate::pi0::{Pi0, Pi0Inputs};
 use crate::preprocess::{image_to_model, pad_to, NormStats};
 use crate::tokenizer::{Tokenizer, TOKENIZER_FILES};
-use crate::{Policy, PolicyObservation, PolicyOutput};
+use crate::{Policy, PolicyObservation, PolicyOutput, Predictions};
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
@@ -25,6 +25,9 @@ pub struct Pi0Policy {
     pub tokenizer: Option<Tokenizer>,
     /// Leading action dims returned (default [`ROBOT_ACTION_DIM`]).
     pub robot_action_dim: usize,
+    /// GeoPredict only: also decode the Gaussians of the current step and render each env
+    /// camera's predicted depth (for the Rerun recording; never needed for actions).
+    pub predict_depth: bool,
 }
 
 /// Initial sampling noise `[horizon * action_dim]`, N(0,1), from its own seeded RNG so that a
@@ -62,7 +65,7 @@ impl Pi0Policy {
                 t.vocab_size()
             );
         }
-        Ok(Self { model, norm_stats, tokenizer, robot_action_dim: ROBOT_ACTION_DIM })
+        Ok(Self { model, norm_stats, tokenizer, robot_action_dim: ROBOT_ACTION_DIM, predict_depth: false })
     }
 
     fn tokens(&self, prompt: &str) -> Result<(Vec<u32>, Vec<bool>)> {
@@ -119,12 +122,20 @@ impl Pi0Policy {
             }
             state.extend(pad_to(&s, cfg.action_dim));
         }
+        let keypoint_history = match &cfg.geopredict {
+            Some(geo) => {
+                let data: Vec<f32> = batch.iter().map(|o| history_window(o, geo.num_keypoints, geo.history_len)).collect::<Result<Vec<_>>>()?.concat();
+                Some(Tensor::from_vec(data, (b, geo.num_keypoints, geo.history_len, 3), dev)?)
+            }
+            None => None,
+        };
         Ok(Pi0Inputs {
             images,
             image_masks,
             tokens: Tensor::from_vec(ids, (b, cfg.max_token_len), dev)?,
             token_mask,
             state: Tensor::from_vec(state, (b, cfg.action_dim), dev)?,
+            keypoint_history,
         })
     }
 
@@ -136,9 +147,27 @@ impl Pi0Policy {
     }
 }
 
+/// GeoPredict's track-encoder input `[K][len][3]` (flattened): the last `len` past keypoint
+/// positions, oldest first. Before the episode has `len` of them the oldest known position
+/// (at the first call: the current one) is repeated, as for a robot at rest.
+fn history_window(obs: &PolicyObservation, k: usize, len: usize) -> Result<Vec<f32>> {
+    anyhow::ensure!(obs.keypoints.len() == k, "GeoPredict tracks {k} keypoints; the observation has {}", obs.keypoints.len());
+    let past = &obs.keypoint_history[obs.keypoint_history.len().saturating_sub(len)..];
+    anyhow::ensure!(past.iter().all(|p| p.len() == k), "keypoint history rows must hold {k} keypoints");
+    let oldest = past.first().unwrap_or(&obs.keypoints);
+    let mut out = Vec::with_capacity(k * len * 3);
+    for kp in 0..k {
+        for i in 0..len {
+            let row = if i + past.len() >= len { &past[i + past.len() - len] } else { oldest };
+            out.extend_from_slice(&row[kp]);
+        }
+    }
+    Ok(out)
+}
+
 impl Policy for Pi0Policy {
     fn name(&self) -> &str {
-        "pi0"
+        if self.model.geo.is_some() { "geopredict" } else { "pi0" }
     }
 
     /// Each observation is sampled on its own, all of them in parallel: on CPU the per-op
@@ -157,6 +186,15 @@ impl Pi0Policy {
         let one = std::slice::from_ref(obs);
         let inputs = self.inputs(one)?;
         let st = self.model.prepare_compact(&inputs)?;
+        let predictions = match self.model.predicted_tracks(&st)? {
+            Some(t) => {
+                let tracks: Vec<Vec<[f32; 3]>> =
+                    t.get(0)?.to_vec3::<f32>()?.into_iter().map(|k| k.into_iter().map(|p| [p[0], p[1], p[2]]).collect()).collect();
+                let depth = if self.predict_depth { self.predicted_depth(&st, &tracks, &obs.cameras)? } else { Vec::new() };
+                Some(Predictions { tracks, depth })
+            }
+            None => None,
+        };
         let actions = self.model.denoise(&st, &self.noise(one)?)?;
         let actions: Vec<Vec<Vec<f32>>> = actions.to_vec3()?;
         let dim = self.robot_action_dim.min(self.model.cfg.action_dim);
@@ -171,7 +209,31 @@ impl Pi0Policy {
                 a
             })
             .collect();
-        Ok(PolicyOutput { actions, predictions: None })
+        Ok(PolicyOutput { actions, predictions })
+    }
+}
+
+impl Pi0Policy {
+    /// GeoPredict's Gaussians of the current step (τ = 0, refined where the predicted
+    /// keypoints are) rendered for every env camera.
+    fn predicted_depth(&self, st: &crate::pi0::PrefixState, tracks: &[Vec<[f32; 3]>], cameras: &[crate::CameraGeometry]) -> Result<Vec<crate::PredictedDepth>> {
+        let (Some(geo), Some(layout)) = (&self.model.geo, &st.geo) else { return Ok(Vec::new()) };
+        let now: Vec<[f32; 3]> = tracks.iter().map(|k| k[0]).collect();
+        let params = geo.gaussians(&st.prefix_out, layout, 0, 0, &now)?.flatten_all()?.to_vec1::<f32>()?;
+        let gaussians = crate::render_op::unpack(&params);
+        Ok(cameras
+            .iter()
+            .map(|c| {
+                let cam = crate::rasterizer::Camera {
+                    intrinsics: c.intrinsics,
+                    world_to_cam: crate::render_op::world_to_cam(&c.cam_to_world),
+                    height: c.height,
+                    width: c.width,
+                };
+                let r = crate::rasterizer::render_depth(&gaussians, &cam);
+                crate::PredictedDepth { camera: c.name.clone(), height: c.height, width: c.width, depth_m: r.depth }
+            })
+            .collect())
     }
 }
 
@@ -215,6 +277,7 @@ mod tests {
             state: (0..8).map(|i| i as f32 * 0.1 - seed as f32 * 0.05).collect(),
             prompt: prompt.into(),
             keypoints: vec![[0.0; 3]; 8],
+            keypoint_history: Vec::new(),
             cameras: vec![],
             noise_seed: seed,
         }

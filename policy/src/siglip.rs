@@ -8,12 +8,12 @@
 //! `encoder.layers.{i}.self_attn.q_proj`, ...
 
 use crate::config::VisionConfig;
-use crate::layers::{attention, split_last, Lin};
+use crate::layers::{attention, split_last, LayerNorm, Lin};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{LayerNorm, VarBuilder};
+use candle_nn::VarBuilder;
 
 fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
-    Ok(LayerNorm::new(vb.get(dim, "weight")?, vb.get(dim, "bias")?, eps))
+    LayerNorm::new(dim, eps, vb)
 }
 
 /// Patch "convolution" + learned position embedding.

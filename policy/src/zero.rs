@@ -81,7 +81,7 @@ mod tests {
         };
         let mut keypoints = vec![[0.1, 0.2, 0.3]; 7];
         keypoints.push([0.0, 0.0, 0.5]);
-        PolicyObservation { images: vec![], state: vec![0.0; 8], prompt: "x".into(), keypoints, cameras: vec![cam], noise_seed: 0 }
+        PolicyObservation { images: vec![], state: vec![0.0; 8], prompt: "x".into(), keypoints, keypoint_history: vec![], cameras: vec![cam], noise_seed: 0 }
     }
 
     #[test]

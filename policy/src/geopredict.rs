@@ -1,0 +1,172 @@
+//! GeoPredict's heads on top of pi0 (paper Sec. 3): what it adds to the token sequence, what
+//! it reads back from the LM's outputs, and its two extra losses.
+//!
+//! Token sequence (five blocks, bidirectional inside a block, causal across blocks):
+//! `[images + text | K history tokens | K future track queries + N spatial queries | state |
+//! H action tokens]`. Blocks 1-3 run through the PaliGemma LM weights (the prefix stream),
+//! blocks 4-5 through the action expert. At inference blocks 1-4 are computed once per chunk
+//! and cached (see [`crate::pi0::Pi0::prepare`]); the voxel decoder and rasterizer run only
+//! in the losses and when predicted depth is asked for.
+//!
+//! Checkpoint tensors (under `geopredict.`; `W` = LM width, `Hd` = `track_hidden`, `C'` =
+//! `decoder_dim`, `N` = coarse voxels, `[out, in]` weights with `[out]` biases):
+//! - `track_encoder.point_mlp.fc1` `[Hd, 3]`, `.fc2` `[W, Hd]`; `track_encoder.history_query`
+//!   `[W]`; `track_encoder.{q,k,v,out}_proj` `[W, W]`
+//! - `future_track_queries` `[K, W]`; `track_decoder.mlp.fc1` `[Hd, W]`, `.fc2` `[3, Hd]`
+//! - `spatial_queries` `[N, W]`
+//! - `voxel_decoder.in_proj` `[C', W]`; `voxel_decoder.up.{0,1}` `[8 C', C']`;
+//!   `voxel_decoder.gaussian_head` `[11 N_G, C']`; `voxel_decoder.refine.fc1` `[C', C']`,
+//!   `.fc2` `[11 N_G', C']`
+
+use crate::config::{GeoConfig, LossWeights};
+use crate::rasterizer::Camera;
+use crate::render_op::{render_depth, workspace_mask};
+use crate::spatial::{refine_voxels, SpatialQueries, VoxelDecoder};
+use crate::track::{TrackDecoder, TrackEncoder, Workspace};
+use candle_core::{DType, Result, Tensor};
+use candle_nn::VarBuilder;
+
+/// Where GeoPredict's tokens sit in the prefix stream.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GeoLayout {
+    /// Index of the first history token; K history, then K future, then N spatial tokens.
+    pub start: usize,
+    pub keypoints: usize,
+    pub spatial: usize,
+}
+
+impl GeoLayout {
+    pub fn future(&self) -> usize {
+        self.start + self.keypoints
+    }
+    pub fn spatial_start(&self) -> usize {
+        self.start + 2 * self.keypoints
+    }
+}
+
+/// Ground truth of one example's depth camera over the H+1 steps.
+#[derive(Debug, Clone)]
+pub struct DepthTarget {
+    pub camera: Camera,
+    pub cam_to_world: [[f32; 4]; 4],
+    /// `[H+1][height * width]` metres.
+    pub depth: Vec<Vec<f32>>,
+}
+
+/// Supervision for GeoPredict's two extra losses.
+#[derive(Debug, Clone)]
+pub struct GeoTargets {
+    /// `[B, K, H+1, 3]` world metres: each keypoint now and at the H future steps.
+    pub tracks: Tensor,
+    /// Per example, per depth-supervised camera.
+    pub depth: Vec<Vec<DepthTarget>>,
+}
+
+/// The three losses and their weighted sum (scalars).
+pub struct GeoLoss {
+    pub action: Tensor,
+    pub track: Tensor,
+    pub depth: Tensor,
+    pub total: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub struct GeoHeads {
+    pub cfg: GeoConfig,
+    track_encoder: TrackEncoder,
+    future_queries: Tensor,
+    track_decoder: TrackDecoder,
+    spatial: SpatialQueries,
+    voxel_decoder: VoxelDecoder,
+}
+
+impl GeoHeads {
+    /// `width`/`heads`: the LM's; `horizon`: H. `vb` points at `geopredict`.
+    pub fn new(cfg: &GeoConfig, width: usize, heads: usize, horizon: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            cfg: cfg.clone(),
+            track_encoder: TrackEncoder::new(cfg, width, heads, vb.pp("track_encoder"))?,
+            future_queries: vb.get((cfg.num_keypoints, width), "future_track_queries")?,
+            track_decoder: TrackDecoder::new(cfg, width, horizon + 1, vb.pp("track_decoder"))?,
+            spatial: SpatialQueries::new(cfg, width, vb.clone())?,
+            voxel_decoder: VoxelDecoder::new(cfg, width, vb.pp("voxel_decoder"))?,
+        })
+    }
+
+    /// Block 2 (`[B, K, W]` history tokens from `history` `[B, K, T, 3]`) and block 3
+    /// (`[B, K + N, W]` future track and spatial queries).
+    pub fn blocks(&self, history: &Tensor) -> Result<(Tensor, Tensor)> {
+        let b = history.dim(0)?;
+        let hist = self.track_encoder.forward(history)?;
+        let queries = Tensor::cat(&[&self.future_queries, &self.spatial.tokens()?], 0)?;
+        let queries = queries.unsqueeze(0)?.broadcast_as((b, queries.dim(0)?, queries.dim(1)?))?.contiguous()?;
+        Ok((hist, queries))
+    }
+
+    /// Predicted tracks `[B, K, H+1, 3]` (world metres) from the LM's final-normed prefix output.
+    pub fn tracks(&self, prefix_out: &Tensor, layout: &GeoLayout) -> Result<Tensor> {
+        self.track_decoder.forward(&prefix_out.narrow(1, layout.future(), layout.keypoints)?)
+    }
+
+    /// `G^total` of example `b` at step `tau`: `[n, 11]` (initial Gaussians of every fine
+    /// voxel, then the refined ones of the voxels holding a predicted keypoint).
+    pub fn gaussians(&self, prefix_out: &Tensor, layout: &GeoLayout, b: usize, tau: usize, keypoints: &[[f32; 3]]) -> Result<Tensor> {
+        let spatial = prefix_out.get(b)?.narrow(0, layout.spatial_start(), layout.spatial)?;
+        let pe = self.track_decoder.time_pe().get(tau)?;
+        let features = self.voxel_decoder.features(&spatial, &pe)?;
+        let init = self.voxel_decoder.gaussians(&features)?;
+        let voxels = refine_voxels(&self.cfg, keypoints);
+        if voxels.is_empty() {
+            return Ok(init);
+        }
+        Tensor::cat(&[init, self.voxel_decoder.refined(&features, &voxels)?], 0)
+    }
+
+    /// `L_track` (MSE over K x (H+1) points, squared distance per point as in Eq. 4, averaged
+    /// over the batch) and `L_depth` (masked L1 over examples, cameras and steps, Eq. 9).
+    pub fn losses(&self, prefix_out: &Tensor, layout: &GeoLayout, targets: &GeoTargets) -> Result<(Tensor, Tensor)> {
+        let pred = self.tracks(prefix_out, layout)?;
+        let track = (&pred - &targets.tracks)?.sqr()?.sum(candle_core::D::Minus1)?.mean_all()?;
+        let dev = prefix_out.device();
+        let ws = Workspace::of(&self.cfg);
+        let pred_host: Vec<Vec<Vec<f32>>> = if targets.depth.is_empty() {
+            Vec::new()
+        } else {
+            (0..pred.dim(0)?).map(|b| pred.get(b)?.to_vec3::<f32>().map(|k| k.into_iter().flatten().collect())).collect::<Result<_>>()?
+        };
+        let mut sum = Tensor::zeros((), DType::F32, dev)?;
+        let mut count = 0f32;
+        for (b, cams) in targets.depth.iter().enumerate() {
+            let steps = cams.first().map_or(0, |c| c.depth.len());
+            for tau in 0..steps {
+                // Keypoints predicted for this step select the refined voxels (no gradient
+                // through the selection, which is discrete).
+                let steps_per_kp = pred.dim(2)?;
+                let kp: Vec<[f32; 3]> = (0..layout.keypoints)
+                    .map(|k| {
+                        let p = &pred_host[b][k * steps_per_kp + tau];
+                        [p[0], p[1], p[2]]
+                    })
+                    .collect();
+                let g = self.gaussians(prefix_out, layout, b, tau, &kp)?;
+                for cam in cams {
+                    let mask = workspace_mask(&cam.depth[tau], &cam.camera, &cam.cam_to_world, &ws);
+                    count += mask.iter().sum::<f32>();
+                    let (h, w) = (cam.camera.height, cam.camera.width);
+                    let mask = Tensor::from_vec(mask, (h, w), dev)?;
+                    let gt = Tensor::from_slice(&cam.depth[tau], (h, w), dev)?;
+                    let err = (render_depth(&g, &cam.camera)? - gt)?.abs()?;
+                    sum = (sum + (err * mask)?.sum_all()?)?;
+                }
+            }
+        }
+        let depth = (sum / count.max(1.0) as f64)?;
+        Ok((track, depth))
+    }
+}
+
+/// `L_total = λ1 L_action + λ2 L_track + λ3 L_depth`.
+pub fn total_loss(w: &LossWeights, action: Tensor, track: Tensor, depth: Tensor) -> Result<GeoLoss> {
+    let total = (((&action * w.action as f64)? + (&track * w.track as f64)?)? + (&depth * w.depth as f64)?)?;
+    Ok(GeoLoss { action, track, depth, total })
+}
