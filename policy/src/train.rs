@@ -93,7 +93,8 @@ pub fn init_geopredict(pi0_dir: &std::path::Path, out: &std::path::Path, geo: &G
     let mut json: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", config_path.display()))?;
     let obj = json.as_object_mut().with_context(|| format!("{} is not a JSON object", config_path.display()))?;
     anyhow::ensure!(!obj.contains_key("geopredict"), "{} is already a GeoPredict checkpoint", pi0_dir.display());
-    obj.insert("geopredict".into(), serde_json::to_value(geo)?);
+    // Through text: f32 fields print as written (0.04), where to_value would widen them to f64.
+    obj.insert("geopredict".into(), serde_json::from_str(&serde_json::to_string(geo)?)?);
     let cfg: Config = serde_json::from_value(json.clone())?;
     cfg.validate()?;
     let dev = Device::Cpu;
