@@ -150,6 +150,8 @@ fn main() -> anyhow::Result<()> {
     }
     println!("peak memory (VmHWM) after GeoPredict: {:.1} MiB", vm_hwm_mib());
     let f = Config::pi0_paper().flops_per_chunk();
+    let g = Config { geopredict: Some(GeoConfig::paper()), ..Config::pi0_paper() }.flops_per_chunk();
+    println!("FLOPs per chunk, GeoPredict at paper scale: {:.2} T (prefix {:.2}, expert {:.2})", g.total() / 1e12, g.prefix / 1e12, g.expert / 1e12);
     let tiny = Config::from_file(&dir.join("config.json"))?.flops_per_chunk();
     println!(
         "FLOPs per chunk: paper {:.2} T (vision {:.2}, prefix {:.2}, expert {:.2}); tiny {:.2} G",

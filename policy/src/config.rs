@@ -262,8 +262,9 @@ impl Config {
         (self.vision.image_size / self.vision.patch_size).pow(2)
     }
 
+    /// Tokens of the LM stream: image patches, text, and GeoPredict's extra tokens.
     pub fn prefix_len(&self) -> usize {
-        self.image_keys.len() * self.num_patches() + self.max_token_len
+        self.image_keys.len() * self.num_patches() + self.max_token_len + self.geopredict.as_ref().map_or(0, |g| g.extra_tokens())
     }
 
     pub fn suffix_len(&self) -> usize {
@@ -306,8 +307,9 @@ impl Config {
     }
 
     /// Floating-point operations (2 per multiply-add) of one action chunk at batch 1:
-    /// vision towers + projector, the LM prefix pass, and the expert denoising steps
-    /// (suffix tokens attending the cached prefix). Norms, softmax and RoPE are ignored.
+    /// vision towers + projector, the prefix pass (LM stream, with GeoPredict's tokens when
+    /// configured, plus the state token through the expert), and the expert denoising steps
+    /// (H action tokens attending the cache). Norms, softmax and RoPE are ignored.
     pub fn flops_per_chunk(&self) -> FlopCount {
         let v = &self.vision;
         let p = self.num_patches() as f64;
@@ -327,14 +329,15 @@ impl Config {
         };
         let prefix = self.prefix_len() as f64;
         let lm = &self.paligemma_lm;
-        let prefix_macs = prefix * lm.depth as f64 * gemma_layer(lm, prefix);
-
         let ex = &self.action_expert;
-        let suffix = self.suffix_len() as f64;
         let ew = ex.width as f64;
         let ad = self.action_dim as f64;
-        let heads = suffix * ad * ew + self.action_horizon as f64 * (2.0 * ew * ew + ew * ew + ew * ad);
-        let step_macs = suffix * ex.depth as f64 * gemma_layer(ex, prefix + suffix) + heads;
+        let state_macs = ad * ew + ex.depth as f64 * gemma_layer(ex, prefix + 1.0);
+        let prefix_macs = prefix * lm.depth as f64 * gemma_layer(lm, prefix) + state_macs;
+
+        let h = self.action_horizon as f64;
+        let heads = h * ad * ew + h * (2.0 * ew * ew + ew * ew + ew * ad);
+        let step_macs = h * ex.depth as f64 * gemma_layer(ex, prefix + 1.0 + h) + heads;
         let expert_macs = self.num_denoising_steps as f64 * step_macs;
         FlopCount { vision: 2.0 * vision_macs, prefix: 2.0 * prefix_macs, expert: 2.0 * expert_macs }
     }
@@ -390,6 +393,16 @@ mod tests {
         assert_eq!(g.num_fine_voxels() * g.gaussians_per_voxel, 160_000);
         assert_eq!(g.extra_tokens(), 16 + 700);
         g.validate().unwrap();
+    }
+
+    #[test]
+    fn geopredict_tokens_lengthen_the_prefix_and_its_cost() {
+        let pi0 = Config::pi0_paper();
+        let geo = Config { geopredict: Some(GeoConfig::paper()), ..pi0.clone() };
+        assert_eq!(geo.prefix_len(), pi0.prefix_len() + 716);
+        let (a, b) = (pi0.flops_per_chunk(), geo.flops_per_chunk());
+        assert_eq!(a.vision, b.vision);
+        assert!(b.prefix > 1.8 * a.prefix && b.expert > a.expert, "{a:?} vs {b:?}");
     }
 
     #[test]
