@@ -11,9 +11,15 @@
 //! bring its transmittance `T (1 - alpha_i)` below 1e-4. Output: `D = sum T_i alpha_i t_z,i`
 //! and `A = sum T_i alpha_i`.
 //!
-//! Speed: Gaussians are binned into 16x16-pixel tiles by a radius outside which `alpha`
-//! is provably below 1/255 (`q >= |d|^2 / lambda_max(Sigma')`), so the cull never changes a
-//! result; tiles render in parallel.
+//! Speed: each splat gets a pixel box (the ellipse `q <= Q` of its conic, with `Q` above the
+//! cut by more than f32 rounding of `q`), outside which `q > q_cut`, so `alpha` is 0 there by
+//! the rule's own evaluation and the cull never changes a result. Splats are binned into
+//! 16x16-pixel tiles by that box; tiles render in parallel, splat-major: each splat visits the
+//! rows and 8-pixel groups of its box whose pixels still composite, `q` for the 8 lanes at once
+//! (AVX where the CPU has it, else the same operations in scalar code: bit-identical, no FMA),
+//! and the lanes it does not cut take exactly the scalar rule's step. A tile stops when all its
+//! pixels have. The backward reuses the forward's binning ([`render_depth_saved`]), replays the
+//! tile loop recording each pixel's contributions, then walks them back to front.
 
 use rayon::prelude::*;
 
@@ -73,7 +79,6 @@ pub const COV_BLUR: f32 = 0.3;
 pub const MAX_ALPHA: f32 = 0.99;
 pub const MIN_ALPHA: f32 = 1.0 / 255.0;
 pub const MIN_TRANSMITTANCE: f32 = 1e-4;
-const TILE: usize = 16;
 
 /// One Gaussian on screen.
 #[derive(Debug, Clone, Copy)]
@@ -205,9 +210,92 @@ pub fn sort_front_to_back(splats: &mut [Splat]) {
     splats.sort_by(|a, b| a.depth.total_cmp(&b.depth).then(a.index.cmp(&b.index)));
 }
 
+/// Pixels per tile side; a tile row is `TILE / LANES` groups of `LANES` pixels.
+const TILE: usize = 16;
+const LANES: usize = 8;
+const GROUPS: usize = TILE / LANES;
+const TILE_PIXELS: usize = TILE * TILE;
+
+/// What the tile loop reads of a splat, in front-to-back order: 48 bytes, one cache line.
+#[derive(Debug, Clone, Copy)]
+struct Prim {
+    cx: f32,
+    cy: f32,
+    /// Conic `a`, `2 b` and `c`: `q = a dx dx + 2b dx dy + c dy dy`, evaluated in exactly the
+    /// order [`splat_alpha`] uses (`2 b` is exact, so `(2b) dx dy` rounds as `2 b dx dy`).
+    a: f32,
+    b2: f32,
+    c: f32,
+    opacity: f32,
+    q_cut: f32,
+    depth: f32,
+    /// Inclusive pixel box (columns, rows) outside which `q > q_cut` for certain; empty when
+    /// `col0 > col1` or `row0 > row1`.
+    col0: i32,
+    col1: i32,
+    row0: i32,
+    row1: i32,
+}
+
+impl Prim {
+    /// The box is the ellipse `q <= Q` of the f32 conic, computed in f64 (exact products of
+    /// f32 values), with `Q` above `q_cut` by more than the f32 rounding of `q` can be:
+    /// every pixel outside it evaluates `q > q_cut`, so [`splat_alpha`] gives 0 there and the
+    /// cull changes nothing. A conic that is not clearly positive definite gets the whole image.
+    fn new(s: &Splat, h: usize, w: usize) -> Prim {
+        let [a, b, c] = s.conic;
+        let mut p = Prim {
+            cx: s.center[0],
+            cy: s.center[1],
+            a,
+            b2: 2.0 * b,
+            c,
+            opacity: s.opacity,
+            q_cut: s.q_cut,
+            depth: s.depth,
+            col0: 0,
+            col1: w as i32 - 1,
+            row0: 0,
+            row1: h as i32 - 1,
+        };
+        let (a, b, c, q_cut) = (a as f64, b as f64, c as f64, s.q_cut as f64);
+        let det = a * c - b * b;
+        if !(a > 0.0 && c > 0.0 && det > 0.0 && q_cut.is_finite() && det.is_finite()) {
+            return p;
+        }
+        // |a dx^2| + |2b dx dy| + |c dy^2| <= k q for every (dx, dy): the f32 evaluation of q
+        // is off by at most a few ulp of that.
+        let k = (a + c) * (a + c) / det;
+        if k > 1e5 {
+            return p;
+        }
+        let q_box = (q_cut + 1e-3) * (1.0 + 2e-6 * k);
+        let hx = (q_box * c / det).sqrt() + 1e-3;
+        let hy = (q_box * a / det).sqrt() + 1e-3;
+        let (cx, cy) = (s.center[0] as f64, s.center[1] as f64);
+        if !(cx.is_finite() && cy.is_finite() && hx.is_finite() && hy.is_finite()) {
+            return p;
+        }
+        // Pixel centres col + 0.5 inside [cx - hx, cx + hx].
+        let span = |lo: f64, hi: f64, n: usize| -> (i32, i32) {
+            let lo = (lo - 0.5).ceil().clamp(0.0, n as f64);
+            let hi = (hi - 0.5).floor().clamp(-1.0, n as f64 - 1.0);
+            (lo as i32, hi as i32)
+        };
+        (p.col0, p.col1) = span(cx - hx, cx + hx, w);
+        (p.row0, p.row1) = span(cy - hy, cy + hy, h);
+        p
+    }
+
+    fn is_empty(&self) -> bool {
+        self.col0 > self.col1 || self.row0 > self.row1
+    }
+}
+
 /// Projected, sorted splats and, per 16x16 tile, the splats that may reach it (front to back).
 struct Binned {
     splats: Vec<Splat>,
+    prims: Vec<Prim>,
     tiles: Vec<Vec<u32>>,
     tiles_x: usize,
 }
@@ -215,56 +303,234 @@ struct Binned {
 fn bin(g: &Gaussians, cam: &Camera) -> Binned {
     let (h, w) = (cam.height, cam.width);
     let mut splats: Vec<Splat> = (0..g.len()).into_par_iter().filter_map(|i| project(g, i, cam)).collect();
-    sort_front_to_back(&mut splats);
+    // Keys are unique (index breaks ties), so the unstable sort gives sort_front_to_back's order.
+    splats.par_sort_unstable_by(|a, b| a.depth.total_cmp(&b.depth).then(a.index.cmp(&b.index)));
+    let prims: Vec<Prim> = splats.par_iter().map(|s| Prim::new(s, h, w)).collect();
     let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
-    // Tile lists keep the global order, so each is already front to back.
-    let mut tiles: Vec<Vec<u32>> = vec![Vec::new(); tiles_x * tiles_y];
-    for (k, s) in splats.iter().enumerate() {
-        let lo_x = ((s.center[0] - s.radius - 0.5) / TILE as f32).floor().max(0.0) as usize;
-        let hi_x = ((s.center[0] + s.radius - 0.5) / TILE as f32).floor();
-        let lo_y = ((s.center[1] - s.radius - 0.5) / TILE as f32).floor().max(0.0) as usize;
-        let hi_y = ((s.center[1] + s.radius - 0.5) / TILE as f32).floor();
-        if hi_x < 0.0 || hi_y < 0.0 {
-            continue;
+    // One tile row per task; lists keep the global order, so each is already front to back.
+    let rows: Vec<Vec<Vec<u32>>> = (0..tiles_y)
+        .into_par_iter()
+        .map(|ty| {
+            let (y0, y1) = ((ty * TILE) as i32, (ty * TILE + TILE - 1) as i32);
+            let mut row: Vec<Vec<u32>> = vec![Vec::new(); tiles_x];
+            for (k, p) in prims.iter().enumerate() {
+                if p.row0 > y1 || p.row1 < y0 || p.is_empty() {
+                    continue;
+                }
+                for list in &mut row[p.col0 as usize / TILE..=p.col1 as usize / TILE] {
+                    list.push(k as u32);
+                }
+            }
+            row
+        })
+        .collect();
+    Binned { splats, prims, tiles: rows.into_iter().flatten().collect(), tiles_x }
+}
+
+/// One tile's pixels: transmittance, outputs and which lanes still composite (bit per lane).
+struct TileState {
+    t: [f32; TILE_PIXELS],
+    depth: [f32; TILE_PIXELS],
+    alpha: [f32; TILE_PIXELS],
+    active: [u8; TILE * GROUPS],
+    remaining: u32,
+}
+
+/// One contribution to a pixel: position in the tile list, `alpha`, `T` before it.
+type Contribution = (u32, f32, f32);
+
+/// `q` of splat `p` on the 8 pixel centres `xs` of a row at `dy` (`cterm = c dy dy`), and the
+/// lanes where `!(q > q_cut)` (those [`splat_alpha`] would evaluate). Plain f32 mul/add in
+/// `splat_alpha`'s order, so every lane equals the scalar rule bit for bit.
+#[inline(always)]
+fn lanes_scalar(p: &Prim, xs: &[f32; LANES], dy: f32, cterm: f32, q: &mut [f32; LANES]) -> u32 {
+    let mut m = 0;
+    for l in 0..LANES {
+        let dx = xs[l] - p.cx;
+        let v = p.a * dx * dx + p.b2 * dx * dy + cterm;
+        q[l] = v;
+        m |= ((!(v > p.q_cut)) as u32) << l;
+    }
+    m
+}
+
+/// [`lanes_scalar`] with AVX: the same operations (no FMA), one lane per pixel.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx")]
+unsafe fn lanes_avx(p: &Prim, xs: &[f32; LANES], dy: f32, cterm: f32, q: &mut [f32; LANES]) -> u32 {
+    use std::arch::x86_64::*;
+    let dx = _mm256_sub_ps(_mm256_loadu_ps(xs.as_ptr()), _mm256_set1_ps(p.cx));
+    let qa = _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(p.a), dx), dx);
+    let qb = _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(p.b2), dx), _mm256_set1_ps(dy));
+    let v = _mm256_add_ps(_mm256_add_ps(qa, qb), _mm256_set1_ps(cterm));
+    _mm256_storeu_ps(q.as_mut_ptr(), v);
+    _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_NGT_UQ>(v, _mm256_set1_ps(p.q_cut))) as u32
+}
+
+/// The tile loop, splat-major: each splat in list order visits the rows and 8-pixel groups of
+/// its box that still composite; the lanes its `q` does not cut take the scalar rule's step
+/// (same `exp`, same order per pixel as [`composite`]). With `REC` the contributions are
+/// recorded instead of summed (the backward pass). Stops when every pixel has stopped.
+macro_rules! tile_loop {
+    ($name:ident, $lanes:ident $(, #[$attr:meta])*) => {
+        $(#[$attr])*
+        unsafe fn $name<const REC: bool>(
+            prims: &[Prim],
+            list: &[u32],
+            (tx0, ty0): (usize, usize),
+            st: &mut TileState,
+            rec: &mut [Vec<Contribution>],
+        ) {
+            let mut xs = [[0.0f32; LANES]; GROUPS];
+            for (g, lane) in xs.iter_mut().enumerate() {
+                for (l, x) in lane.iter_mut().enumerate() {
+                    *x = (tx0 + g * LANES + l) as f32 + 0.5;
+                }
+            }
+            let (tx0i, ty0i) = (tx0 as i32, ty0 as i32);
+            let mut q = [0.0f32; LANES];
+            for (pos, &k) in list.iter().enumerate() {
+                if st.remaining == 0 {
+                    break;
+                }
+                let p = &prims[k as usize];
+                let (r0, r1) = (p.row0.max(ty0i), p.row1.min(ty0i + TILE as i32 - 1));
+                let (c0, c1) = (p.col0.max(tx0i), p.col1.min(tx0i + TILE as i32 - 1));
+                if r0 > r1 || c0 > c1 {
+                    continue;
+                }
+                let (g0, g1) = (((c0 - tx0i) as usize) / LANES, ((c1 - tx0i) as usize) / LANES);
+                for r in r0..=r1 {
+                    let lr = (r - ty0i) as usize;
+                    let dy = (r as f32 + 0.5) - p.cy;
+                    let cterm = p.c * dy * dy;
+                    for g in g0..=g1 {
+                        let gi = lr * GROUPS + g;
+                        let act = st.active[gi] as u32;
+                        if act == 0 {
+                            continue;
+                        }
+                        let mut m = $lanes(p, &xs[g], dy, cterm, &mut q) & act;
+                        while m != 0 {
+                            let l = m.trailing_zeros() as usize;
+                            m &= m - 1;
+                            let a = (p.opacity * (-0.5 * q[l]).exp()).min(MAX_ALPHA);
+                            if a < MIN_ALPHA {
+                                continue;
+                            }
+                            let px = gi * LANES + l;
+                            let t = st.t[px];
+                            let next = t * (1.0 - a);
+                            if next < MIN_TRANSMITTANCE {
+                                st.active[gi] &= !(1u8 << l);
+                                st.remaining -= 1;
+                                continue;
+                            }
+                            if REC {
+                                rec[px].push((pos as u32, a, t));
+                            } else {
+                                st.depth[px] += t * a * p.depth;
+                                st.alpha[px] += t * a;
+                            }
+                            st.t[px] = next;
+                        }
+                    }
+                }
+            }
         }
-        let (hi_x, hi_y) = ((hi_x as usize).min(tiles_x.saturating_sub(1)), (hi_y as usize).min(tiles_y.saturating_sub(1)));
-        for ty in lo_y..=hi_y {
-            for tx in lo_x..=hi_x {
-                tiles[ty * tiles_x + tx].push(k as u32);
+    };
+}
+
+tile_loop!(tile_scalar, lanes_scalar);
+#[cfg(target_arch = "x86_64")]
+tile_loop!(tile_avx, lanes_avx, #[target_feature(enable = "avx")]);
+
+/// Whether the tile loop may use AVX on this machine.
+fn simd_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Runs the tile loop on `tile`; pixels outside the image, and with `grad` those whose
+/// gradient is 0, do not composite.
+fn run_tile<const REC: bool>(
+    b: &Binned,
+    tile: usize,
+    (h, w): (usize, usize),
+    grad: Option<&[f32]>,
+    simd: bool,
+    rec: &mut [Vec<Contribution>],
+) -> TileState {
+    let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
+    let mut st = TileState {
+        t: [1.0; TILE_PIXELS],
+        depth: [0.0; TILE_PIXELS],
+        alpha: [0.0; TILE_PIXELS],
+        active: [0; TILE * GROUPS],
+        remaining: 0,
+    };
+    for lr in 0..TILE {
+        for lc in 0..TILE {
+            let (r, c) = (ty0 + lr, tx0 + lc);
+            if r < h && c < w && grad.is_none_or(|g| g[r * w + c] != 0.0) {
+                st.active[lr * GROUPS + lc / LANES] |= 1 << (lc % LANES);
+                st.remaining += 1;
             }
         }
     }
-    Binned { splats, tiles, tiles_x }
+    let list = &b.tiles[tile];
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: `simd` is only true where `simd_available()` found AVX.
+        unsafe { tile_avx::<REC>(&b.prims, list, (tx0, ty0), &mut st, rec) };
+        return st;
+    }
+    let _ = simd;
+    // SAFETY: plain code (the function is unsafe only to share the macro with the AVX one).
+    unsafe { tile_scalar::<REC>(&b.prims, list, (tx0, ty0), &mut st, rec) };
+    st
 }
 
-/// Pixel coordinates `(row, col)` of a tile, row-major.
-fn tile_pixels(tile: usize, tiles_x: usize, h: usize, w: usize) -> impl Iterator<Item = (usize, usize)> {
-    let (tx, ty) = (tile % tiles_x, tile / tiles_x);
-    (ty * TILE..((ty + 1) * TILE).min(h)).flat_map(move |r| (tx * TILE..((tx + 1) * TILE).min(w)).map(move |c| (r, c)))
+fn forward(b: &Binned, (h, w): (usize, usize), simd: bool) -> DepthRender {
+    let rendered: Vec<TileState> =
+        (0..b.tiles.len()).into_par_iter().map(|tile| run_tile::<false>(b, tile, (h, w), None, simd, &mut [])).collect();
+    let mut out = DepthRender { depth: vec![0.0; h * w], alpha: vec![0.0; h * w] };
+    for (tile, st) in rendered.iter().enumerate() {
+        let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
+        for lr in 0..TILE.min(h - ty0) {
+            let (r, n) = (ty0 + lr, TILE.min(w - tx0));
+            out.depth[r * w + tx0..r * w + tx0 + n].copy_from_slice(&st.depth[lr * TILE..lr * TILE + n]);
+            out.alpha[r * w + tx0..r * w + tx0 + n].copy_from_slice(&st.alpha[lr * TILE..lr * TILE + n]);
+        }
+    }
+    out
 }
 
 /// Renders depth and accumulated alpha of `g` seen from `cam`.
 pub fn render_depth(g: &Gaussians, cam: &Camera) -> DepthRender {
-    let (h, w) = (cam.height, cam.width);
-    let Binned { splats, tiles, tiles_x } = bin(g, cam);
-    let rendered: Vec<(usize, Vec<(f32, f32)>)> = (0..tiles.len())
-        .into_par_iter()
-        .map(|tile| {
-            let list = &tiles[tile];
-            let px: Vec<(f32, f32)> = tile_pixels(tile, tiles_x, h, w)
-                .map(|(r, c)| composite(list.iter().map(|&k| &splats[k as usize]), c as f32 + 0.5, r as f32 + 0.5))
-                .collect();
-            (tile, px)
-        })
-        .collect();
-    let mut out = DepthRender { depth: vec![0.0; h * w], alpha: vec![0.0; h * w] };
-    for (tile, px) in rendered {
-        for ((r, c), (d, a)) in tile_pixels(tile, tiles_x, h, w).zip(px) {
-            out.depth[r * w + c] = d;
-            out.alpha[r * w + c] = a;
-        }
-    }
-    out
+    forward(&bin(g, cam), (cam.height, cam.width), simd_available())
+}
+
+/// What [`render_depth_saved`] keeps for the backward pass: the projected, sorted, binned
+/// splats, so the backward does not project and sort again.
+pub struct ForwardState {
+    binned: Binned,
+    height: usize,
+    width: usize,
+}
+
+/// [`render_depth`], keeping the binning for [`ForwardState::backward`].
+pub fn render_depth_saved(g: &Gaussians, cam: &Camera) -> (DepthRender, ForwardState) {
+    let binned = bin(g, cam);
+    let out = forward(&binned, (cam.height, cam.width), simd_available());
+    (out, ForwardState { binned, height: cam.height, width: cam.width })
 }
 
 /// Gradients of `sum(grad_depth * depth)` with respect to the Gaussians' parameters.
@@ -288,63 +554,70 @@ struct ScreenGrad {
 /// Backward pass of [`render_depth`]'s depth: `grad_depth` is `[height, width]`. Alpha capped
 /// at 0.99, skipped contributions and the transmittance stop pass no gradient (as in gsplat).
 pub fn render_depth_backward(g: &Gaussians, cam: &Camera, grad_depth: &[f32]) -> GaussianGrads {
+    ForwardState { binned: bin(g, cam), height: cam.height, width: cam.width }.backward(g, cam, grad_depth)
+}
+
+impl ForwardState {
+    /// [`render_depth_backward`] for the `g` and `cam` this state was rendered from.
+    pub fn backward(&self, g: &Gaussians, cam: &Camera, grad_depth: &[f32]) -> GaussianGrads {
+        assert_eq!((cam.height, cam.width), (self.height, self.width), "backward with another camera than the forward's");
+        backward(&self.binned, g, cam, grad_depth, simd_available())
+    }
+}
+
+fn backward(b: &Binned, g: &Gaussians, cam: &Camera, grad_depth: &[f32], simd: bool) -> GaussianGrads {
     let (h, w) = (cam.height, cam.width);
     assert_eq!(grad_depth.len(), h * w, "grad_depth must be [height, width]");
-    let Binned { splats, tiles, tiles_x } = bin(g, cam);
-    // Per tile: screen-space gradients of the splats it touched, merged afterwards.
-    let per_tile: Vec<Vec<(u32, ScreenGrad)>> = (0..tiles.len())
+    let splats = &b.splats;
+    // Per tile: the forward again (pixels with a gradient only), recording each pixel's
+    // contributions; then per pixel, back to front, the screen-space gradients of the splats,
+    // summed per tile in pixel order and merged over tiles in tile order.
+    let per_tile: Vec<Vec<(u32, ScreenGrad)>> = (0..b.tiles.len())
         .into_par_iter()
-        .map(|tile| {
-            let list = &tiles[tile];
-            let mut acc: std::collections::HashMap<u32, ScreenGrad> = std::collections::HashMap::new();
-            let mut used: Vec<(u32, f32, f32)> = Vec::new(); // (splat, alpha, T before)
-            for (r, c) in tile_pixels(tile, tiles_x, h, w) {
-                let gd = grad_depth[r * w + c];
-                if gd == 0.0 {
-                    continue;
-                }
-                let (x, y) = (c as f32 + 0.5, r as f32 + 0.5);
-                // Forward again, remembering what contributed.
-                used.clear();
-                let mut t = 1.0f32;
-                for &k in list {
-                    let a = splat_alpha(&splats[k as usize], x, y);
-                    if a < MIN_ALPHA {
-                        continue;
+        .map_init(
+            || vec![Vec::<Contribution>::new(); TILE_PIXELS],
+            |rec, tile| {
+                rec.iter_mut().for_each(Vec::clear);
+                run_tile::<true>(b, tile, (h, w), Some(grad_depth), simd, rec);
+                let list = &b.tiles[tile];
+                let last = rec.iter().filter_map(|r| r.last().map(|c| c.0 as usize + 1)).max().unwrap_or(0);
+                let mut acc = vec![ScreenGrad::default(); last];
+                let mut touched = vec![false; last];
+                let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
+                for lr in 0..TILE.min(h - ty0) {
+                    for lc in 0..TILE.min(w - tx0) {
+                        let (r, c) = (ty0 + lr, tx0 + lc);
+                        let gd = grad_depth[r * w + c];
+                        let (x, y) = (c as f32 + 0.5, r as f32 + 0.5);
+                        // Back to front: suffix = sum over later contributions of T_j a_j d_j.
+                        let mut suffix = 0.0f32;
+                        for &(pos, a, t_i) in rec[lr * TILE + lc].iter().rev() {
+                            let s = &splats[list[pos as usize] as usize];
+                            touched[pos as usize] = true;
+                            let e = &mut acc[pos as usize];
+                            e.depth += gd * t_i * a;
+                            let d_alpha = gd * (t_i * s.depth - suffix / (1.0 - a));
+                            suffix += t_i * a * s.depth;
+                            if s.opacity * 1.0 >= MAX_ALPHA && a >= MAX_ALPHA {
+                                continue; // capped: alpha does not move
+                            }
+                            let gauss = a / s.opacity;
+                            e.opacity += d_alpha * gauss;
+                            // alpha = o exp(-q/2): d alpha / d q = -alpha / 2.
+                            let d_q = -0.5 * a * d_alpha;
+                            let (dx, dy) = (x - s.center[0], y - s.center[1]);
+                            e.conic[0] += d_q * dx * dx;
+                            e.conic[1] += d_q * 2.0 * dx * dy;
+                            e.conic[2] += d_q * dy * dy;
+                            // q depends on the centre through dx, dy.
+                            e.center[0] += -d_q * (2.0 * s.conic[0] * dx + 2.0 * s.conic[1] * dy);
+                            e.center[1] += -d_q * (2.0 * s.conic[1] * dx + 2.0 * s.conic[2] * dy);
+                        }
                     }
-                    let next = t * (1.0 - a);
-                    if next < MIN_TRANSMITTANCE {
-                        break;
-                    }
-                    used.push((k, a, t));
-                    t = next;
                 }
-                // Back to front: suffix = sum over later contributions of T_j a_j d_j.
-                let mut suffix = 0.0f32;
-                for &(k, a, t_i) in used.iter().rev() {
-                    let s = &splats[k as usize];
-                    let e = acc.entry(k).or_default();
-                    e.depth += gd * t_i * a;
-                    let d_alpha = gd * (t_i * s.depth - suffix / (1.0 - a));
-                    suffix += t_i * a * s.depth;
-                    if s.opacity * 1.0 >= MAX_ALPHA && a >= MAX_ALPHA {
-                        continue; // capped: alpha does not move
-                    }
-                    let gauss = a / s.opacity;
-                    e.opacity += d_alpha * gauss;
-                    // alpha = o exp(-q/2): d alpha / d q = -alpha / 2.
-                    let d_q = -0.5 * a * d_alpha;
-                    let (dx, dy) = (x - s.center[0], y - s.center[1]);
-                    e.conic[0] += d_q * dx * dx;
-                    e.conic[1] += d_q * 2.0 * dx * dy;
-                    e.conic[2] += d_q * dy * dy;
-                    // q depends on the centre through dx, dy.
-                    e.center[0] += -d_q * (2.0 * s.conic[0] * dx + 2.0 * s.conic[1] * dy);
-                    e.center[1] += -d_q * (2.0 * s.conic[1] * dx + 2.0 * s.conic[2] * dy);
-                }
-            }
-            acc.into_iter().collect()
-        })
+                (0..last).filter(|&pos| touched[pos]).map(|pos| (list[pos], acc[pos])).collect()
+            },
+        )
         .collect();
     let mut screen = vec![ScreenGrad::default(); splats.len()];
     for (k, sg) in per_tile.into_iter().flatten() {
@@ -358,24 +631,40 @@ pub fn render_depth_backward(g: &Gaussians, cam: &Camera, grad_depth: &[f32]) ->
             e.conic[i] += sg.conic[i];
         }
     }
+    let params: Vec<Option<ParamGrad>> =
+        splats.par_iter().zip(&screen).map(|(s, sg)| chain_to_parameters(g, s.index, cam, sg)).collect();
     let mut out = GaussianGrads {
         means: vec![[0.0; 3]; g.len()],
         quats: vec![[0.0; 4]; g.len()],
         scales: vec![[0.0; 3]; g.len()],
         opacities: vec![0.0; g.len()],
     };
-    for (s, sg) in splats.iter().zip(&screen) {
-        chain_to_parameters(g, s.index, cam, sg, &mut out);
+    for (s, p) in splats.iter().zip(params) {
+        let (Some(p), i) = (p, s.index) else { continue };
+        for k in 0..3 {
+            out.means[i][k] += p.mean[k];
+            out.scales[i][k] += p.scale[k];
+        }
+        out.quats[i] = add4(out.quats[i], p.quat);
+        out.opacities[i] += p.opacity;
     }
     out
+}
+
+/// One Gaussian's parameter gradients.
+struct ParamGrad {
+    mean: [f32; 3],
+    quat: [f32; 4],
+    scale: [f32; 3],
+    opacity: f32,
 }
 
 type M3 = [[f32; 3]; 3];
 
 /// From screen-space gradients to the Gaussian's mean, quaternion, scales and opacity.
-fn chain_to_parameters(g: &Gaussians, i: usize, cam: &Camera, sg: &ScreenGrad, out: &mut GaussianGrads) {
+fn chain_to_parameters(g: &Gaussians, i: usize, cam: &Camera, sg: &ScreenGrad) -> Option<ParamGrad> {
     let wm = &cam.world_to_cam;
-    let Some(Geometry { t, r, m, jw, p, sa, sb, sc: scc, det }) = geometry(g, i, cam) else { return };
+    let Geometry { t, r, m, jw, p, sa, sb, sc: scc, det } = geometry(g, i, cam)?;
     let (fx, fy) = (cam.intrinsics[0][0], cam.intrinsics[1][1]);
     let (tz, tz2, tz3) = (t[2], t[2] * t[2], t[2] * t[2] * t[2]);
     let sc = g.scales[i];
@@ -404,17 +693,15 @@ fn chain_to_parameters(g: &Gaussians, i: usize, cam: &Camera, sg: &ScreenGrad, o
     gt[1] += sg.center[1] * fy / tz;
     gt[2] += sg.center[1] * (-fy * t[1] / tz2);
     gt[2] += sg.depth;
-    // t = W mu + b.
-    for b in 0..3 {
-        out.means[i][b] += (0..3).map(|a| wm[a][b] * gt[a]).sum::<f32>();
-    }
-    // M = R diag(s).
-    for b in 0..3 {
-        out.scales[i][b] += (0..3).map(|a| gm[a][b] * r[a][b]).sum::<f32>();
-    }
     let gr: M3 = std::array::from_fn(|a| std::array::from_fn(|b| gm[a][b] * sc[b]));
-    out.quats[i] = add4(out.quats[i], quat_grad(g.quats[i], &gr));
-    out.opacities[i] += sg.opacity;
+    Some(ParamGrad {
+        // t = W mu + b.
+        mean: std::array::from_fn(|b| (0..3).map(|a| wm[a][b] * gt[a]).sum::<f32>()),
+        quat: quat_grad(g.quats[i], &gr),
+        // M = R diag(s).
+        scale: std::array::from_fn(|b| (0..3).map(|a| gm[a][b] * r[a][b]).sum::<f32>()),
+        opacity: sg.opacity,
+    })
 }
 
 fn add4(a: [f32; 4], b: [f32; 4]) -> [f32; 4] {
@@ -474,13 +761,13 @@ pub fn render_file(input: &std::path::Path, output: &std::path::Path) -> anyhow:
         height: h,
         width: w,
     };
-    let out = render_depth(&g, &cam);
+    let (out, state) = render_depth_saved(&g, &cam);
     let mut tensors = std::collections::HashMap::new();
     tensors.insert("depth".to_string(), Tensor::from_vec(out.depth, (h, w), &dev)?);
     tensors.insert("alpha".to_string(), Tensor::from_vec(out.alpha, (h, w), &dev)?);
     if t.contains_key("grad_depth") {
         let gd = get("grad_depth", &[Some(h), Some(w)])?;
-        let grads = render_depth_backward(&g, &cam, &gd);
+        let grads = state.backward(&g, &cam, &gd);
         let flat3 = |v: Vec<[f32; 3]>| v.into_iter().flatten().collect::<Vec<f32>>();
         tensors.insert("grad_means".into(), Tensor::from_vec(flat3(grads.means), (n, 3), &dev)?);
         tensors.insert("grad_quats".into(), Tensor::from_vec(grads.quats.into_iter().flatten().collect::<Vec<f32>>(), (n, 4), &dev)?);
@@ -593,6 +880,130 @@ mod tests {
         // Opacity is capped at 0.99.
         let out = render_depth(&stack(&[1.0], 1.0), &cam);
         assert!((out.alpha[i] - 0.99).abs() < 1e-6);
+    }
+
+    /// Gaussians on a jittered voxel grid (dense, overlapping: tiles stop early, pixels hit the
+    /// transmittance floor) plus a few needles and discs, in front of the test camera.
+    fn dense_gaussians(seed: u64) -> Gaussians {
+        let mut g = random_gaussians(1, seed);
+        let extra = random_gaussians(2400, seed + 2);
+        for (i, k) in (0..12).flat_map(|i| (0..10).flat_map(move |j| (0..5).map(move |k| (i, j, k)))).enumerate() {
+            let (ix, iy, iz) = k;
+            for n in 0..4 {
+                let e = 4 * i + n;
+                let m = extra.means[e];
+                g.means.push([-0.6 + 0.1 * ix as f32 + 0.1 * (m[0] + 0.6) / 1.2, -0.5 + 0.1 * iy as f32 + 0.1 * (m[1] + 0.5), 1.0 + 0.1 * iz as f32 + 0.05 * (m[2] - 0.5)]);
+                g.quats.push(extra.quats[e]);
+                let s = extra.scales[e];
+                g.scales.push(match e % 50 {
+                    0 => [0.4, 0.004, 0.004],
+                    1 => [0.3, 0.3, 0.002],
+                    _ => [s[0] * 0.5, s[1] * 0.5, s[2] * 0.5],
+                });
+                g.opacities.push(extra.opacities[e]);
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn simd_and_scalar_tile_loops_equal_the_brute_force_rule_on_a_dense_scene() {
+        let cam = camera();
+        for seed in [5, 9] {
+            let g = dense_gaussians(seed);
+            let b = bin(&g, &cam);
+            let want = brute_force(&g, &cam);
+            let scalar = forward(&b, (cam.height, cam.width), false);
+            assert_eq!(scalar, want, "scalar tile loop, seed {seed}");
+            if simd_available() {
+                assert_eq!(forward(&b, (cam.height, cam.width), true), want, "AVX tile loop, seed {seed}");
+            }
+            let full = want.alpha.iter().filter(|&&a| a > 0.99).count();
+            assert!(full > cam.height * cam.width / 4, "seed {seed}: only {full} opaque pixels");
+        }
+    }
+
+    /// The backward rule with nothing culled, pixel by pixel over all splats.
+    fn brute_force_backward(g: &Gaussians, cam: &Camera, grad: &[f32]) -> GaussianGrads {
+        let mut splats: Vec<Splat> = (0..g.len()).filter_map(|i| project(g, i, cam)).collect();
+        sort_front_to_back(&mut splats);
+        let mut screen = vec![ScreenGrad::default(); splats.len()];
+        for r in 0..cam.height {
+            for c in 0..cam.width {
+                let gd = grad[r * cam.width + c];
+                let (x, y) = (c as f32 + 0.5, r as f32 + 0.5);
+                let (mut t, mut used) = (1.0f32, Vec::new());
+                for (k, s) in splats.iter().enumerate() {
+                    let a = splat_alpha(s, x, y);
+                    if a < MIN_ALPHA {
+                        continue;
+                    }
+                    if t * (1.0 - a) < MIN_TRANSMITTANCE {
+                        break;
+                    }
+                    used.push((k, a, t));
+                    t *= 1.0 - a;
+                }
+                let mut suffix = 0.0f32;
+                for &(k, a, t_i) in used.iter().rev() {
+                    let (s, e) = (&splats[k], &mut screen[k]);
+                    e.depth += gd * t_i * a;
+                    let d_alpha = gd * (t_i * s.depth - suffix / (1.0 - a));
+                    suffix += t_i * a * s.depth;
+                    if s.opacity >= MAX_ALPHA && a >= MAX_ALPHA {
+                        continue;
+                    }
+                    e.opacity += d_alpha * a / s.opacity;
+                    let d_q = -0.5 * a * d_alpha;
+                    let (dx, dy) = (x - s.center[0], y - s.center[1]);
+                    e.conic[0] += d_q * dx * dx;
+                    e.conic[1] += d_q * 2.0 * dx * dy;
+                    e.conic[2] += d_q * dy * dy;
+                    e.center[0] += -d_q * (2.0 * s.conic[0] * dx + 2.0 * s.conic[1] * dy);
+                    e.center[1] += -d_q * (2.0 * s.conic[1] * dx + 2.0 * s.conic[2] * dy);
+                }
+            }
+        }
+        let mut out = GaussianGrads {
+            means: vec![[0.0; 3]; g.len()],
+            quats: vec![[0.0; 4]; g.len()],
+            scales: vec![[0.0; 3]; g.len()],
+            opacities: vec![0.0; g.len()],
+        };
+        for (s, sg) in splats.iter().zip(&screen) {
+            let p = chain_to_parameters(g, s.index, cam, sg).unwrap();
+            out.means[s.index] = p.mean;
+            out.quats[s.index] = p.quat;
+            out.scales[s.index] = p.scale;
+            out.opacities[s.index] = p.opacity;
+        }
+        out
+    }
+
+    #[test]
+    fn backward_paths_agree_with_each_other_and_with_the_unculled_rule() {
+        let cam = camera();
+        let g = dense_gaussians(13);
+        // Zeros in part of the image: those pixels are left out of the replay.
+        let grad: Vec<f32> = (0..cam.height * cam.width).map(|i| if i % 7 == 3 { 0.0 } else { 0.5 + (i % 5) as f32 * 0.1 }).collect();
+        let plain = render_depth_backward(&g, &cam, &grad);
+        let (fwd, state) = render_depth_saved(&g, &cam);
+        assert_eq!(fwd, render_depth(&g, &cam));
+        assert_eq!(state.backward(&g, &cam, &grad), plain);
+        let scalar = backward(&bin(&g, &cam), &g, &cam, &grad, false);
+        assert_eq!(scalar, plain, "scalar and AVX backward");
+        // Against the unculled rule: the same terms, summed in another order.
+        let want = brute_force_backward(&g, &cam, &grad);
+        let close = |name: &str, a: &[f32], b: &[f32]| {
+            let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                assert!((x - y).abs() <= 1e-4 * scale + 1e-6, "{name}[{i}]: {x} vs {y} (scale {scale})");
+            }
+        };
+        close("means", plain.means.as_flattened(), want.means.as_flattened());
+        close("quats", plain.quats.as_flattened(), want.quats.as_flattened());
+        close("scales", plain.scales.as_flattened(), want.scales.as_flattened());
+        close("opacities", &plain.opacities, &want.opacities);
     }
 
     /// Central finite difference of sum(grad * depth) in f64 around parameter `set`.
