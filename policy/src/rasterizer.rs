@@ -182,7 +182,36 @@ pub fn splat_alpha(s: &Splat, x: f32, y: f32) -> f32 {
     if q > s.q_cut {
         return 0.0;
     }
-    (s.opacity * (-0.5 * q).exp()).min(MAX_ALPHA)
+    (s.opacity * exp_f32(-0.5 * q)).min(MAX_ALPHA)
+}
+
+const EXP_LO: f32 = -87.0;
+const EXP_HI: f32 = 88.0;
+/// 1.5 * 2^23: adding and subtracting it rounds to the nearest integer (ties to even).
+const ROUND_MAGIC: f32 = 12_582_912.0;
+/// ln 2 in two parts (Cody-Waite): `n * LN2_HI` is exact for the `n` that occur.
+const LN2_HI: f32 = 0.693_359_375;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// exp(r) ~ 1 + r + r^2 P(r) on [-ln2/2, ln2/2] (the Cephes expf coefficients).
+const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+
+/// `e^x` in f32 within about 1 ulp (of the correctly rounded value) for `x` in [-87, 88]
+/// (clamped there: outside it alpha is far below 1/255 or capped at 0.99 either way), from
+/// mul, add and a float-to-int conversion only, no FMA: the rule's `exp`, so that the 8-lane
+/// tile loop ([`exp_avx2`]: the same operations) and this agree bit for bit.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    let x = x.max(EXP_LO).min(EXP_HI);
+    let n = (x * std::f32::consts::LOG2_E + ROUND_MAGIC) - ROUND_MAGIC;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let z = r * r;
+    let mut y = EXP_POLY[0];
+    for &c in &EXP_POLY[1..] {
+        y = y * r + c;
+    }
+    let y = (y * z + r) + 1.0;
+    // 2^n from its bits: (n + 127) << 23, formed exactly in f32 and converted.
+    y * f32::from_bits(((n + 127.0) * 8_388_608.0) as i32 as u32)
 }
 
 /// Composites `splats` (front to back) at one pixel: `(depth, alpha)`.
@@ -292,46 +321,112 @@ impl Prim {
     }
 }
 
-/// Projected, sorted splats and, per 16x16 tile, the splats that may reach it (front to back).
+/// Projected splats with a non-empty box, sorted front to back, and per 16x16 tile the
+/// positions of those that may reach it (in that order, so front to back).
 struct Binned {
-    splats: Vec<Splat>,
     prims: Vec<Prim>,
-    tiles: Vec<Vec<u32>>,
+    /// The Gaussian each prim came from.
+    order: Vec<u32>,
+    /// Tile `t`'s list is `items[start[t]..start[t + 1]]`.
+    start: Vec<usize>,
+    items: Vec<u32>,
     tiles_x: usize,
+}
+
+impl Binned {
+    fn list(&self, tile: usize) -> &[u32] {
+        &self.items[self.start[tile]..self.start[tile + 1]]
+    }
+
+    fn tiles(&self) -> usize {
+        self.start.len() - 1
+    }
+}
+
+/// A `u32` whose order is `f32::total_cmp`'s.
+fn total_order_key(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b >> 31 == 1 {
+        !b
+    } else {
+        b | 0x8000_0000
+    }
+}
+
+/// Stable LSD radix sort of `(key, value)` pairs by key (11 bits a pass; passes where every
+/// key has the same digit are skipped).
+fn radix_sort(mut a: Vec<(u32, u32)>) -> Vec<(u32, u32)> {
+    let mut b = vec![(0u32, 0u32); a.len()];
+    for shift in [0, 11, 22] {
+        let mut count = vec![0usize; 2048];
+        for &(k, _) in &a {
+            count[((k >> shift) & 2047) as usize] += 1;
+        }
+        if count.iter().any(|&c| c == a.len()) {
+            continue;
+        }
+        let mut sum = 0;
+        for c in count.iter_mut() {
+            (*c, sum) = (sum, sum + *c);
+        }
+        for &e in &a {
+            let d = ((e.0 >> shift) & 2047) as usize;
+            b[count[d]] = e;
+            count[d] += 1;
+        }
+        std::mem::swap(&mut a, &mut b);
+    }
+    a
 }
 
 fn bin(g: &Gaussians, cam: &Camera) -> Binned {
     let (h, w) = (cam.height, cam.width);
-    let mut splats: Vec<Splat> = (0..g.len()).into_par_iter().filter_map(|i| project(g, i, cam)).collect();
-    // Keys are unique (index breaks ties), so the unstable sort gives sort_front_to_back's order.
-    splats.par_sort_unstable_by(|a, b| a.depth.total_cmp(&b.depth).then(a.index.cmp(&b.index)));
-    let prims: Vec<Prim> = splats.par_iter().map(|s| Prim::new(s, h, w)).collect();
-    let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
-    // One tile row per task; lists keep the global order, so each is already front to back.
-    let rows: Vec<Vec<Vec<u32>>> = (0..tiles_y)
+    assert!(g.len() < u32::MAX as usize, "too many Gaussians");
+    let projected: Vec<Option<Prim>> = (0..g.len())
         .into_par_iter()
-        .map(|ty| {
-            let (y0, y1) = ((ty * TILE) as i32, (ty * TILE + TILE - 1) as i32);
-            let mut row: Vec<Vec<u32>> = vec![Vec::new(); tiles_x];
-            for (k, p) in prims.iter().enumerate() {
-                if p.row0 > y1 || p.row1 < y0 || p.is_empty() {
-                    continue;
-                }
-                for list in &mut row[p.col0 as usize / TILE..=p.col1 as usize / TILE] {
-                    list.push(k as u32);
-                }
-            }
-            row
-        })
+        .map(|i| project(g, i, cam).map(|s| Prim::new(&s, h, w)).filter(|p| !p.is_empty()))
         .collect();
-    Binned { splats, prims, tiles: rows.into_iter().flatten().collect(), tiles_x }
+    // Front to back by depth, ties by index (sort_front_to_back's order): a stable sort of
+    // the depths' total-order keys, in index order.
+    let keys: Vec<(u32, u32)> =
+        projected.iter().enumerate().filter_map(|(i, p)| p.as_ref().map(|p| (total_order_key(p.depth), i as u32))).collect();
+    let order: Vec<u32> = radix_sort(keys).into_iter().map(|(_, i)| i).collect();
+    let prims: Vec<Prim> = order.par_iter().map(|&i| projected[i as usize].unwrap()).collect();
+    drop(projected);
+    let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
+    let tile_box = |p: &Prim| (p.col0 as usize / TILE, p.col1 as usize / TILE, p.row0 as usize / TILE, p.row1 as usize / TILE);
+    let mut start = vec![0usize; tiles_x * tiles_y + 1];
+    for p in &prims {
+        let (x0, x1, y0, y1) = tile_box(p);
+        for ty in y0..=y1 {
+            for c in &mut start[ty * tiles_x + x0 + 1..=ty * tiles_x + x1 + 1] {
+                *c += 1;
+            }
+        }
+    }
+    for t in 0..tiles_x * tiles_y {
+        start[t + 1] += start[t];
+    }
+    let mut cursor = start[..tiles_x * tiles_y].to_vec();
+    let mut items = vec![0u32; start[tiles_x * tiles_y]];
+    for (k, p) in prims.iter().enumerate() {
+        let (x0, x1, y0, y1) = tile_box(p);
+        for ty in y0..=y1 {
+            for cur in &mut cursor[ty * tiles_x + x0..=ty * tiles_x + x1] {
+                items[*cur] = k as u32;
+                *cur += 1;
+            }
+        }
+    }
+    Binned { prims, order, start, items, tiles_x }
 }
 
-/// One tile's pixels: transmittance, outputs and which lanes still composite (bit per lane).
+/// One tile's pixels, in groups of 8 lanes (group `lr * GROUPS + lc / 8`, lane `lc % 8`):
+/// transmittance, outputs, and which lanes still composite (bit per lane).
 struct TileState {
-    t: [f32; TILE_PIXELS],
-    depth: [f32; TILE_PIXELS],
-    alpha: [f32; TILE_PIXELS],
+    t: [[f32; LANES]; TILE * GROUPS],
+    depth: [[f32; LANES]; TILE * GROUPS],
+    alpha: [[f32; LANES]; TILE * GROUPS],
     active: [u8; TILE * GROUPS],
     remaining: u32,
 }
@@ -339,41 +434,134 @@ struct TileState {
 /// One contribution to a pixel: position in the tile list, `alpha`, `T` before it.
 type Contribution = (u32, f32, f32);
 
-/// `q` of splat `p` on the 8 pixel centres `xs` of a row at `dy` (`cterm = c dy dy`), and the
-/// lanes where `!(q > q_cut)` (those [`splat_alpha`] would evaluate). Plain f32 mul/add in
-/// `splat_alpha`'s order, so every lane equals the scalar rule bit for bit.
-#[inline(always)]
-fn lanes_scalar(p: &Prim, xs: &[f32; LANES], dy: f32, cterm: f32, q: &mut [f32; LANES]) -> u32 {
-    let mut m = 0;
-    for l in 0..LANES {
-        let dx = xs[l] - p.cx;
-        let v = p.a * dx * dx + p.b2 * dx * dy + cterm;
-        q[l] = v;
-        m |= ((!(v > p.q_cut)) as u32) << l;
-    }
-    m
+/// What one splat did to one 8-pixel group: lanes that stopped, lanes it contributed to, and
+/// (recording) their alpha and transmittance before it.
+struct GroupStep {
+    stopped: u32,
+    added: u32,
+    alpha: [f32; LANES],
+    t: [f32; LANES],
 }
 
-/// [`lanes_scalar`] with AVX: the same operations (no FMA), one lane per pixel.
+/// [`composite`]'s step for splat `p` on the active lanes `act` of one group, the pixel
+/// centres `xs` of a row at `dy` from the splat (`cterm = c dy dy`): plain f32 operations in
+/// [`splat_alpha`]'s order, lane by lane.
+#[inline(always)]
+fn group_scalar<const REC: bool>(
+    p: &Prim,
+    (xs, dy, cterm): (&[f32; LANES], f32, f32),
+    act: u32,
+    t: &mut [f32; LANES],
+    depth: &mut [f32; LANES],
+    alpha: &mut [f32; LANES],
+) -> GroupStep {
+    let mut out = GroupStep { stopped: 0, added: 0, alpha: [0.0; LANES], t: [0.0; LANES] };
+    for l in 0..LANES {
+        let dx = xs[l] - p.cx;
+        let q = p.a * dx * dx + p.b2 * dx * dy + cterm;
+        if act >> l & 1 == 0 || q > p.q_cut {
+            continue;
+        }
+        let a = (p.opacity * exp_f32(-0.5 * q)).min(MAX_ALPHA);
+        if a < MIN_ALPHA {
+            continue;
+        }
+        let tl = t[l];
+        let next = tl * (1.0 - a);
+        if next < MIN_TRANSMITTANCE {
+            out.stopped |= 1 << l;
+            continue;
+        }
+        if REC {
+            (out.alpha[l], out.t[l]) = (a, tl);
+        } else {
+            depth[l] += tl * a * p.depth;
+            alpha[l] += tl * a;
+        }
+        t[l] = next;
+        out.added |= 1 << l;
+    }
+    out
+}
+
+/// [`group_scalar`] with AVX2, one pixel per lane: the same operations in the same order (no
+/// FMA; blends where the scalar code branches), so every lane equals it bit for bit.
 #[cfg(target_arch = "x86_64")]
 #[inline]
-#[target_feature(enable = "avx")]
-unsafe fn lanes_avx(p: &Prim, xs: &[f32; LANES], dy: f32, cterm: f32, q: &mut [f32; LANES]) -> u32 {
+#[target_feature(enable = "avx2")]
+unsafe fn group_avx2<const REC: bool>(
+    p: &Prim,
+    (xs, dy, cterm): (&[f32; LANES], f32, f32),
+    act: u32,
+    t: &mut [f32; LANES],
+    depth: &mut [f32; LANES],
+    alpha: &mut [f32; LANES],
+) -> GroupStep {
     use std::arch::x86_64::*;
+    let mut out = GroupStep { stopped: 0, added: 0, alpha: [0.0; LANES], t: [0.0; LANES] };
     let dx = _mm256_sub_ps(_mm256_loadu_ps(xs.as_ptr()), _mm256_set1_ps(p.cx));
     let qa = _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(p.a), dx), dx);
     let qb = _mm256_mul_ps(_mm256_mul_ps(_mm256_set1_ps(p.b2), dx), _mm256_set1_ps(dy));
-    let v = _mm256_add_ps(_mm256_add_ps(qa, qb), _mm256_set1_ps(cterm));
-    _mm256_storeu_ps(q.as_mut_ptr(), v);
-    _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_NGT_UQ>(v, _mm256_set1_ps(p.q_cut))) as u32
+    let q = _mm256_add_ps(_mm256_add_ps(qa, qb), _mm256_set1_ps(cterm));
+    let bits = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    let actv = _mm256_castsi256_ps(_mm256_cmpeq_epi32(_mm256_and_si256(_mm256_set1_epi32(act as i32), bits), bits));
+    let live = _mm256_and_ps(actv, _mm256_cmp_ps::<_CMP_NGT_UQ>(q, _mm256_set1_ps(p.q_cut)));
+    if _mm256_movemask_ps(live) == 0 {
+        return out;
+    }
+    let e = exp_avx2(_mm256_mul_ps(_mm256_set1_ps(-0.5), q));
+    let a = _mm256_min_ps(_mm256_mul_ps(_mm256_set1_ps(p.opacity), e), _mm256_set1_ps(MAX_ALPHA));
+    let contrib = _mm256_and_ps(live, _mm256_cmp_ps::<_CMP_NLT_UQ>(a, _mm256_set1_ps(MIN_ALPHA)));
+    let tv = _mm256_loadu_ps(t.as_ptr());
+    let next = _mm256_mul_ps(tv, _mm256_sub_ps(_mm256_set1_ps(1.0), a));
+    let stop = _mm256_and_ps(contrib, _mm256_cmp_ps::<_CMP_LT_OQ>(next, _mm256_set1_ps(MIN_TRANSMITTANCE)));
+    let add = _mm256_andnot_ps(stop, contrib);
+    out.stopped = _mm256_movemask_ps(stop) as u32;
+    out.added = _mm256_movemask_ps(add) as u32;
+    if out.added == 0 {
+        return out;
+    }
+    let ta = _mm256_mul_ps(tv, a);
+    if REC {
+        _mm256_storeu_ps(out.alpha.as_mut_ptr(), a);
+        _mm256_storeu_ps(out.t.as_mut_ptr(), tv);
+    } else {
+        let d = _mm256_loadu_ps(depth.as_ptr());
+        let d = _mm256_blendv_ps(d, _mm256_add_ps(d, _mm256_mul_ps(ta, _mm256_set1_ps(p.depth))), add);
+        _mm256_storeu_ps(depth.as_mut_ptr(), d);
+        let s = _mm256_loadu_ps(alpha.as_ptr());
+        _mm256_storeu_ps(alpha.as_mut_ptr(), _mm256_blendv_ps(s, _mm256_add_ps(s, ta), add));
+    }
+    _mm256_storeu_ps(t.as_mut_ptr(), _mm256_blendv_ps(tv, next, add));
+    out
+}
+
+/// [`exp_f32`] on 8 lanes, the same operations.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+unsafe fn exp_avx2(x: std::arch::x86_64::__m256) -> std::arch::x86_64::__m256 {
+    use std::arch::x86_64::*;
+    let s = _mm256_set1_ps;
+    let x = _mm256_min_ps(_mm256_max_ps(x, s(EXP_LO)), s(EXP_HI));
+    let n = _mm256_sub_ps(_mm256_add_ps(_mm256_mul_ps(x, s(std::f32::consts::LOG2_E)), s(ROUND_MAGIC)), s(ROUND_MAGIC));
+    let r = _mm256_sub_ps(_mm256_sub_ps(x, _mm256_mul_ps(n, s(LN2_HI))), _mm256_mul_ps(n, s(LN2_LO)));
+    let z = _mm256_mul_ps(r, r);
+    let mut y = s(EXP_POLY[0]);
+    for &c in &EXP_POLY[1..] {
+        y = _mm256_add_ps(_mm256_mul_ps(y, r), s(c));
+    }
+    let y = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(y, z), r), s(1.0));
+    let scale = _mm256_castsi256_ps(_mm256_cvttps_epi32(_mm256_mul_ps(_mm256_add_ps(n, s(127.0)), s(8_388_608.0))));
+    _mm256_mul_ps(y, scale)
 }
 
 /// The tile loop, splat-major: each splat in list order visits the rows and 8-pixel groups of
-/// its box that still composite; the lanes its `q` does not cut take the scalar rule's step
-/// (same `exp`, same order per pixel as [`composite`]). With `REC` the contributions are
-/// recorded instead of summed (the backward pass). Stops when every pixel has stopped.
+/// its box that still composite and takes [`composite`]'s step on their lanes (so each pixel
+/// sees the same splats in the same order). With `REC` the contributions are recorded instead
+/// of summed (the backward pass). Stops when every pixel has stopped.
 macro_rules! tile_loop {
-    ($name:ident, $lanes:ident $(, #[$attr:meta])*) => {
+    ($name:ident, $group:ident $(, #[$attr:meta])*) => {
         $(#[$attr])*
         unsafe fn $name<const REC: bool>(
             prims: &[Prim],
@@ -389,7 +577,6 @@ macro_rules! tile_loop {
                 }
             }
             let (tx0i, ty0i) = (tx0 as i32, ty0 as i32);
-            let mut q = [0.0f32; LANES];
             for (pos, &k) in list.iter().enumerate() {
                 if st.remaining == 0 {
                     break;
@@ -411,29 +598,18 @@ macro_rules! tile_loop {
                         if act == 0 {
                             continue;
                         }
-                        let mut m = $lanes(p, &xs[g], dy, cterm, &mut q) & act;
-                        while m != 0 {
-                            let l = m.trailing_zeros() as usize;
-                            m &= m - 1;
-                            let a = (p.opacity * (-0.5 * q[l]).exp()).min(MAX_ALPHA);
-                            if a < MIN_ALPHA {
-                                continue;
+                        let step = $group::<REC>(p, (&xs[g], dy, cterm), act, &mut st.t[gi], &mut st.depth[gi], &mut st.alpha[gi]);
+                        if step.stopped != 0 {
+                            st.active[gi] &= !(step.stopped as u8);
+                            st.remaining -= step.stopped.count_ones();
+                        }
+                        if REC {
+                            let mut m = step.added;
+                            while m != 0 {
+                                let l = m.trailing_zeros() as usize;
+                                m &= m - 1;
+                                rec[gi * LANES + l].push((pos as u32, step.alpha[l], step.t[l]));
                             }
-                            let px = gi * LANES + l;
-                            let t = st.t[px];
-                            let next = t * (1.0 - a);
-                            if next < MIN_TRANSMITTANCE {
-                                st.active[gi] &= !(1u8 << l);
-                                st.remaining -= 1;
-                                continue;
-                            }
-                            if REC {
-                                rec[px].push((pos as u32, a, t));
-                            } else {
-                                st.depth[px] += t * a * p.depth;
-                                st.alpha[px] += t * a;
-                            }
-                            st.t[px] = next;
                         }
                     }
                 }
@@ -442,15 +618,15 @@ macro_rules! tile_loop {
     };
 }
 
-tile_loop!(tile_scalar, lanes_scalar);
+tile_loop!(tile_scalar, group_scalar);
 #[cfg(target_arch = "x86_64")]
-tile_loop!(tile_avx, lanes_avx, #[target_feature(enable = "avx")]);
+tile_loop!(tile_avx2, group_avx2, #[target_feature(enable = "avx2")]);
 
-/// Whether the tile loop may use AVX on this machine.
+/// Whether the tile loop may use AVX2 on this machine.
 fn simd_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("avx")
+        std::is_x86_feature_detected!("avx2")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -470,9 +646,9 @@ fn run_tile<const REC: bool>(
 ) -> TileState {
     let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
     let mut st = TileState {
-        t: [1.0; TILE_PIXELS],
-        depth: [0.0; TILE_PIXELS],
-        alpha: [0.0; TILE_PIXELS],
+        t: [[1.0; LANES]; TILE * GROUPS],
+        depth: [[0.0; LANES]; TILE * GROUPS],
+        alpha: [[0.0; LANES]; TILE * GROUPS],
         active: [0; TILE * GROUPS],
         remaining: 0,
     };
@@ -485,29 +661,29 @@ fn run_tile<const REC: bool>(
             }
         }
     }
-    let list = &b.tiles[tile];
+    let list = b.list(tile);
     #[cfg(target_arch = "x86_64")]
     if simd {
-        // SAFETY: `simd` is only true where `simd_available()` found AVX.
-        unsafe { tile_avx::<REC>(&b.prims, list, (tx0, ty0), &mut st, rec) };
+        // SAFETY: `simd` is only true where `simd_available()` found AVX2.
+        unsafe { tile_avx2::<REC>(&b.prims, list, (tx0, ty0), &mut st, rec) };
         return st;
     }
     let _ = simd;
-    // SAFETY: plain code (the function is unsafe only to share the macro with the AVX one).
+    // SAFETY: plain code (the function is unsafe only to share the macro with the AVX2 one).
     unsafe { tile_scalar::<REC>(&b.prims, list, (tx0, ty0), &mut st, rec) };
     st
 }
 
 fn forward(b: &Binned, (h, w): (usize, usize), simd: bool) -> DepthRender {
     let rendered: Vec<TileState> =
-        (0..b.tiles.len()).into_par_iter().map(|tile| run_tile::<false>(b, tile, (h, w), None, simd, &mut [])).collect();
+        (0..b.tiles()).into_par_iter().map(|tile| run_tile::<false>(b, tile, (h, w), None, simd, &mut [])).collect();
     let mut out = DepthRender { depth: vec![0.0; h * w], alpha: vec![0.0; h * w] };
     for (tile, st) in rendered.iter().enumerate() {
         let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
         for lr in 0..TILE.min(h - ty0) {
             let (r, n) = (ty0 + lr, TILE.min(w - tx0));
-            out.depth[r * w + tx0..r * w + tx0 + n].copy_from_slice(&st.depth[lr * TILE..lr * TILE + n]);
-            out.alpha[r * w + tx0..r * w + tx0 + n].copy_from_slice(&st.alpha[lr * TILE..lr * TILE + n]);
+            out.depth[r * w + tx0..r * w + tx0 + n].copy_from_slice(&st.depth.as_flattened()[lr * TILE..lr * TILE + n]);
+            out.alpha[r * w + tx0..r * w + tx0 + n].copy_from_slice(&st.alpha.as_flattened()[lr * TILE..lr * TILE + n]);
         }
     }
     out
@@ -568,18 +744,17 @@ impl ForwardState {
 fn backward(b: &Binned, g: &Gaussians, cam: &Camera, grad_depth: &[f32], simd: bool) -> GaussianGrads {
     let (h, w) = (cam.height, cam.width);
     assert_eq!(grad_depth.len(), h * w, "grad_depth must be [height, width]");
-    let splats = &b.splats;
     // Per tile: the forward again (pixels with a gradient only), recording each pixel's
     // contributions; then per pixel, back to front, the screen-space gradients of the splats,
     // summed per tile in pixel order and merged over tiles in tile order.
-    let per_tile: Vec<Vec<(u32, ScreenGrad)>> = (0..b.tiles.len())
+    let per_tile: Vec<Vec<(u32, ScreenGrad)>> = (0..b.tiles())
         .into_par_iter()
         .map_init(
             || vec![Vec::<Contribution>::new(); TILE_PIXELS],
             |rec, tile| {
                 rec.iter_mut().for_each(Vec::clear);
                 run_tile::<true>(b, tile, (h, w), Some(grad_depth), simd, rec);
-                let list = &b.tiles[tile];
+                let list = b.list(tile);
                 let last = rec.iter().filter_map(|r| r.last().map(|c| c.0 as usize + 1)).max().unwrap_or(0);
                 let mut acc = vec![ScreenGrad::default(); last];
                 let mut touched = vec![false; last];
@@ -592,7 +767,7 @@ fn backward(b: &Binned, g: &Gaussians, cam: &Camera, grad_depth: &[f32], simd: b
                         // Back to front: suffix = sum over later contributions of T_j a_j d_j.
                         let mut suffix = 0.0f32;
                         for &(pos, a, t_i) in rec[lr * TILE + lc].iter().rev() {
-                            let s = &splats[list[pos as usize] as usize];
+                            let s = &b.prims[list[pos as usize] as usize];
                             touched[pos as usize] = true;
                             let e = &mut acc[pos as usize];
                             e.depth += gd * t_i * a;
@@ -605,13 +780,13 @@ fn backward(b: &Binned, g: &Gaussians, cam: &Camera, grad_depth: &[f32], simd: b
                             e.opacity += d_alpha * gauss;
                             // alpha = o exp(-q/2): d alpha / d q = -alpha / 2.
                             let d_q = -0.5 * a * d_alpha;
-                            let (dx, dy) = (x - s.center[0], y - s.center[1]);
+                            let (dx, dy) = (x - s.cx, y - s.cy);
                             e.conic[0] += d_q * dx * dx;
                             e.conic[1] += d_q * 2.0 * dx * dy;
                             e.conic[2] += d_q * dy * dy;
-                            // q depends on the centre through dx, dy.
-                            e.center[0] += -d_q * (2.0 * s.conic[0] * dx + 2.0 * s.conic[1] * dy);
-                            e.center[1] += -d_q * (2.0 * s.conic[1] * dx + 2.0 * s.conic[2] * dy);
+                            // q depends on the centre through dx, dy (b2 = 2 b exactly).
+                            e.center[0] += -d_q * (2.0 * s.a * dx + s.b2 * dy);
+                            e.center[1] += -d_q * (s.b2 * dx + 2.0 * s.c * dy);
                         }
                     }
                 }
@@ -619,7 +794,7 @@ fn backward(b: &Binned, g: &Gaussians, cam: &Camera, grad_depth: &[f32], simd: b
             },
         )
         .collect();
-    let mut screen = vec![ScreenGrad::default(); splats.len()];
+    let mut screen = vec![ScreenGrad::default(); b.prims.len()];
     for (k, sg) in per_tile.into_iter().flatten() {
         let e = &mut screen[k as usize];
         e.opacity += sg.opacity;
@@ -631,16 +806,25 @@ fn backward(b: &Binned, g: &Gaussians, cam: &Camera, grad_depth: &[f32], simd: b
             e.conic[i] += sg.conic[i];
         }
     }
-    let params: Vec<Option<ParamGrad>> =
-        splats.par_iter().zip(&screen).map(|(s, sg)| chain_to_parameters(g, s.index, cam, sg)).collect();
+    // A splat without screen-space gradient gets zeros (what the chain rule gives it), so it
+    // is left out.
+    let zero = |sg: &ScreenGrad| {
+        sg.opacity == 0.0 && sg.depth == 0.0 && sg.center.iter().chain(&sg.conic).all(|&v| v == 0.0)
+    };
+    let params: Vec<Option<ParamGrad>> = b
+        .order
+        .par_iter()
+        .zip(&screen)
+        .map(|(&i, sg)| if zero(sg) { None } else { chain_to_parameters(g, i as usize, cam, sg) })
+        .collect();
     let mut out = GaussianGrads {
         means: vec![[0.0; 3]; g.len()],
         quats: vec![[0.0; 4]; g.len()],
         scales: vec![[0.0; 3]; g.len()],
         opacities: vec![0.0; g.len()],
     };
-    for (s, p) in splats.iter().zip(params) {
-        let (Some(p), i) = (p, s.index) else { continue };
+    for (&i, p) in b.order.iter().zip(params) {
+        let (Some(p), i) = (p, i as usize) else { continue };
         for k in 0..3 {
             out.means[i][k] += p.mean[k];
             out.scales[i][k] += p.scale[k];
@@ -1004,6 +1188,32 @@ mod tests {
         close("quats", plain.quats.as_flattened(), want.quats.as_flattened());
         close("scales", plain.scales.as_flattened(), want.scales.as_flattened());
         close("opacities", &plain.opacities, &want.opacities);
+    }
+
+    #[test]
+    fn exp_f32_is_within_two_ulp_of_exp_and_the_avx2_lanes_equal_it() {
+        let xs: Vec<f32> = (0..2_000_000).map(|i| -87.0 + i as f32 * (175.0 / 2e6)).chain((0..600_000).map(|i| -i as f32 * 1e-5)).collect();
+        let mut worst = 0;
+        for &x in &xs {
+            let (got, want) = (exp_f32(x), (x as f64).exp() as f32);
+            worst = worst.max((got.to_bits() as i64 - want.to_bits() as i64).abs());
+        }
+        assert!(worst <= 2, "exp_f32 is off by {worst} ulp");
+        assert_eq!(exp_f32(0.0), 1.0);
+        #[cfg(target_arch = "x86_64")]
+        if simd_available() {
+            for c in xs.chunks_exact(LANES) {
+                let mut got = [0.0f32; LANES];
+                // SAFETY: AVX2 was detected.
+                unsafe {
+                    use std::arch::x86_64::*;
+                    _mm256_storeu_ps(got.as_mut_ptr(), exp_avx2(_mm256_loadu_ps(c.as_ptr())));
+                }
+                for (g, &x) in got.iter().zip(c) {
+                    assert_eq!(g.to_bits(), exp_f32(x).to_bits(), "exp at {x}");
+                }
+            }
+        }
     }
 
     /// Central finite difference of sum(grad * depth) in f64 around parameter `set`.
