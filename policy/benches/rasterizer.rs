@@ -7,7 +7,7 @@
 //! at a tiny one (10x10x6 x 4 + 512 = 2,912). Writes the paper scene as a `render-depth`
 //! input file; with RASTER_BENCH_PYTHON set to a python with numpy, runs
 //! envs/python/tools/rasterize_numpy.py on it and prints its forward time and its largest
-//! difference from the Rust depth.
+//! difference from the Rust depth. RASTER_BENCH_ONLY=paper (or tiny) runs one count only.
 //!
 //! `cargo bench -p geopredict-policy --bench rasterizer`
 
@@ -192,7 +192,12 @@ fn main() -> anyhow::Result<()> {
     let cam = camera();
     let grad = grad_depth(&cam);
     println!("rasterizer bench: 224x224, f=270, {iters} iterations (median), threads={}", rayon::current_num_threads());
+    // RASTER_BENCH_ONLY=paper or tiny runs one of them.
+    let only = std::env::var("RASTER_BENCH_ONLY").unwrap_or_default();
     for (name, n) in [("paper", [40, 40, 25]), ("tiny", [10, 10, 6])] {
+        if !only.is_empty() && only != name {
+            continue;
+        }
         let g = scene(n, 7);
         let covered = render_depth(&g, &cam).alpha.iter().filter(|&&a| a > 0.5).count() as f64 / (224.0 * 224.0);
         println!(

@@ -388,37 +388,72 @@ fn bin(g: &Gaussians, cam: &Camera) -> Binned {
         .collect();
     // Front to back by depth, ties by index (sort_front_to_back's order): a stable sort of
     // the depths' total-order keys, in index order.
-    let keys: Vec<(u32, u32)> =
-        projected.iter().enumerate().filter_map(|(i, p)| p.as_ref().map(|p| (total_order_key(p.depth), i as u32))).collect();
+    let keys: Vec<(u32, u32)> = projected
+        .par_iter()
+        .enumerate()
+        .filter_map(|(i, p)| p.as_ref().map(|p| (total_order_key(p.depth), i as u32)))
+        .collect();
     let order: Vec<u32> = radix_sort(keys).into_iter().map(|(_, i)| i).collect();
     let prims: Vec<Prim> = order.par_iter().map(|&i| projected[i as usize].unwrap()).collect();
     drop(projected);
     let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
-    let tile_box = |p: &Prim| (p.col0 as usize / TILE, p.col1 as usize / TILE, p.row0 as usize / TILE, p.row1 as usize / TILE);
-    let mut start = vec![0usize; tiles_x * tiles_y + 1];
-    for p in &prims {
-        let (x0, x1, y0, y1) = tile_box(p);
-        for ty in y0..=y1 {
-            for c in &mut start[ty * tiles_x + x0 + 1..=ty * tiles_x + x1 + 1] {
-                *c += 1;
+    let n_tiles = tiles_x * tiles_y;
+    // Tile lists by counting, in parallel over chunks of the sorted prims: chunk j's entries
+    // of tile t go after those of chunks < j, so every list stays in sorted order.
+    let for_tiles = |p: &Prim, f: &mut dyn FnMut(usize)| {
+        let (x0, x1) = (p.col0 as usize / TILE, p.col1 as usize / TILE);
+        for ty in p.row0 as usize / TILE..=p.row1 as usize / TILE {
+            for t in ty * tiles_x + x0..=ty * tiles_x + x1 {
+                f(t);
             }
         }
-    }
-    for t in 0..tiles_x * tiles_y {
-        start[t + 1] += start[t];
-    }
-    let mut cursor = start[..tiles_x * tiles_y].to_vec();
-    let mut items = vec![0u32; start[tiles_x * tiles_y]];
-    for (k, p) in prims.iter().enumerate() {
-        let (x0, x1, y0, y1) = tile_box(p);
-        for ty in y0..=y1 {
-            for cur in &mut cursor[ty * tiles_x + x0..=ty * tiles_x + x1] {
-                items[*cur] = k as u32;
-                *cur += 1;
+    };
+    let chunk = prims.len().div_ceil(4 * rayon::current_num_threads()).max(1024);
+    let mut cursors: Vec<Vec<usize>> = prims
+        .par_chunks(chunk)
+        .map(|ps| {
+            let mut count = vec![0usize; n_tiles];
+            for p in ps {
+                for_tiles(p, &mut |t| count[t] += 1);
             }
+            count
+        })
+        .collect();
+    let mut start = vec![0usize; n_tiles + 1];
+    for t in 0..n_tiles {
+        let mut at = start[t];
+        for c in cursors.iter_mut() {
+            (c[t], at) = (at, at + c[t]);
         }
+        start[t + 1] = at;
     }
+    let mut items = vec![0u32; start[n_tiles]];
+    let out = SharedSlice(items.as_mut_ptr());
+    prims.par_chunks(chunk).zip(cursors.par_iter_mut()).enumerate().for_each(|(j, (ps, cur))| {
+        for (k, p) in ps.iter().enumerate() {
+            let k = (j * chunk + k) as u32;
+            // SAFETY: the cursors of different chunks and tiles cover disjoint ranges of
+            // `items`, each inside it (the counts above), and `items` outlives this loop.
+            for_tiles(p, &mut |t| unsafe {
+                out.write(cur[t], k);
+                cur[t] += 1;
+            });
+        }
+    });
     Binned { prims, order, start, items, tiles_x }
+}
+
+/// `items` of [`bin`], written from several threads at disjoint positions.
+struct SharedSlice(*mut u32);
+// SAFETY: only used for writes to disjoint positions (see `bin`).
+unsafe impl Sync for SharedSlice {}
+
+impl SharedSlice {
+    /// # Safety
+    /// `i` is in bounds and no other thread writes or reads position `i` meanwhile.
+    unsafe fn write(&self, i: usize, v: u32) {
+        *self.0.add(i) = v;
+    }
 }
 
 /// One tile's pixels, in groups of 8 lanes (group `lr * GROUPS + lc / 8`, lane `lc % 8`):
@@ -1214,6 +1249,39 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn render_file_round_trip_matches_the_functions() {
+        use candle_core::{Device, Tensor};
+        let (cam, dev) = (camera(), Device::Cpu);
+        let g = dense_gaussians(17);
+        let n = g.len();
+        let grad: Vec<f32> = (0..cam.height * cam.width).map(|i| (i % 3) as f32 * 0.5).collect();
+        let mut t = std::collections::HashMap::new();
+        t.insert("means".to_string(), Tensor::from_vec(g.means.concat(), (n, 3), &dev).unwrap());
+        t.insert("quats".to_string(), Tensor::from_vec(g.quats.concat(), (n, 4), &dev).unwrap());
+        t.insert("scales".to_string(), Tensor::from_vec(g.scales.concat(), (n, 3), &dev).unwrap());
+        t.insert("opacities".to_string(), Tensor::from_vec(g.opacities.clone(), n, &dev).unwrap());
+        t.insert("K".to_string(), Tensor::from_vec(cam.intrinsics.concat(), (3, 3), &dev).unwrap());
+        t.insert("world_to_cam".to_string(), Tensor::from_vec(cam.world_to_cam.concat(), (4, 4), &dev).unwrap());
+        t.insert("image_hw".to_string(), Tensor::from_vec(vec![cam.height as i64, cam.width as i64], 2, &dev).unwrap());
+        t.insert("grad_depth".to_string(), Tensor::from_vec(grad.clone(), (cam.height, cam.width), &dev).unwrap());
+        let dir = std::env::temp_dir().join(format!("rasterizer-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (input, output) = (dir.join("in.safetensors"), dir.join("out.safetensors"));
+        candle_core::safetensors::save(&t, &input).unwrap();
+        render_file(&input, &output).unwrap();
+        let out = candle_core::safetensors::load(&output, &dev).unwrap();
+        let flat = |name: &str| out[name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let want = render_depth(&g, &cam);
+        assert_eq!((flat("depth"), flat("alpha")), (want.depth, want.alpha));
+        let grads = render_depth_backward(&g, &cam, &grad);
+        assert_eq!(flat("grad_means"), grads.means.concat());
+        assert_eq!(flat("grad_quats"), grads.quats.concat());
+        assert_eq!(flat("grad_scales"), grads.scales.concat());
+        assert_eq!(flat("grad_opacities"), grads.opacities);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     /// Central finite difference of sum(grad * depth) in f64 around parameter `set`.
