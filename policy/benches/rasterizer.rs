@@ -9,7 +9,8 @@
 //! envs/python/tools/rasterize_numpy.py on it and prints its forward time and its largest
 //! difference from the Rust depth. RASTER_BENCH_ONLY=paper (or tiny) runs one count only.
 //!
-//! `cargo bench -p geopredict-policy --bench rasterizer`
+//! `cargo bench -p geopredict-policy --bench rasterizer`; times are wall clock, so other load on
+//! the machine shows in them (the minimum is printed beside the median).
 
 use geopredict_policy::rasterizer::{
     render_depth, render_depth_backward, render_depth_saved, Camera, Gaussians,
@@ -126,7 +127,8 @@ fn grad_depth(cam: &Camera) -> Vec<f32> {
     (0..cam.height * cam.width).map(|i| 0.5 + 0.5 * ((i % cam.width) as f32 * 0.05 + (i / cam.width) as f32 * 0.03).sin()).collect()
 }
 
-fn median_ms(iters: usize, mut f: impl FnMut()) -> f64 {
+/// Median and minimum wall time of `iters` runs after a warm-up, in ms.
+fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64) {
     f(); // warm-up
     let mut ms: Vec<f64> = (0..iters)
         .map(|_| {
@@ -136,7 +138,7 @@ fn median_ms(iters: usize, mut f: impl FnMut()) -> f64 {
         })
         .collect();
     ms.sort_by(f64::total_cmp);
-    ms[ms.len() / 2]
+    (ms[ms.len() / 2], ms[0])
 }
 
 fn save_scene(g: &Gaussians, cam: &Camera, grad: &[f32], path: &Path) -> anyhow::Result<()> {
@@ -209,19 +211,22 @@ fn main() -> anyhow::Result<()> {
             100.0 * in_view(&g, &cam),
             100.0 * covered
         );
-        let fwd = median_ms(iters, || {
+        let fwd = time_ms(iters, || {
             std::hint::black_box(render_depth(&g, &cam));
         });
-        let fwd_bwd = median_ms(iters, || {
+        let fwd_bwd = time_ms(iters, || {
             let (out, state) = render_depth_saved(&g, &cam);
             std::hint::black_box((out, state.backward(&g, &cam, &grad)));
         });
-        let separate = median_ms(iters, || {
+        let separate = time_ms(iters, || {
             std::hint::black_box((render_depth(&g, &cam), render_depth_backward(&g, &cam, &grad)));
         });
-        println!("  forward {fwd:.1} ms");
-        println!("  forward + backward {fwd_bwd:.1} ms (render_depth_saved + backward)");
-        println!("  forward + backward {separate:.1} ms (render_depth + render_depth_backward, binning twice)");
+        println!("  forward {:.1} ms (min {:.1})", fwd.0, fwd.1);
+        println!("  forward + backward {:.1} ms (min {:.1}; render_depth_saved + backward)", fwd_bwd.0, fwd_bwd.1);
+        println!(
+            "  forward + backward {:.1} ms (min {:.1}; render_depth + render_depth_backward, binning twice)",
+            separate.0, separate.1
+        );
         if name == "paper" {
             let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
             std::fs::create_dir_all(&dir)?;

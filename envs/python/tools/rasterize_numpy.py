@@ -10,8 +10,9 @@ T (1 - alpha) below 1e-4; depth = sum T_i alpha_i t_z,i, alpha = sum T_i alpha_i
 IN holds `render-depth`'s inputs (means, quats, scales, opacities, K, world_to_cam, image_hw;
 grad_depth is ignored). Prints the forward time (median of N runs, default 3) and, with --out,
 writes `depth` and `alpha` [H, W] (f32). Everything is float32 in the Rust code's order of
-operations (sums left to right, transmittance and depth accumulated sequentially), so the
-results match the Rust ones up to the last bit of exp/log.
+operations (sums left to right, transmittance and depth accumulated sequentially) and with the
+rule's own exp (exp_f32 in rasterizer.rs, mirrored here), so the results match the Rust ones
+bit for bit except where NumPy's float32 log (in the 1/255 cut) rounds unlike libm's.
 
 Vectorised: the projection over all Gaussians at once; compositing per 16x16 tile over chunks
 of the tile's depth-sorted list, alpha for every (pixel, Gaussian) pair of a chunk as one array,
@@ -34,8 +35,29 @@ MAX_ALPHA = F(0.99)
 MIN_ALPHA = F(1.0) / F(255.0)
 MIN_T = F(1e-4)
 TILE = 16
+# The rule's exp (exp_f32 in rasterizer.rs): Cody-Waite reduction and the Cephes polynomial,
+# float32 mul/add only, so that it rounds exactly as the Rust code does.
+EXP_LO, EXP_HI = F(-87.0), F(88.0)
+ROUND_MAGIC = F(12582912.0)
+LOG2_E = F(1.4426950408889634)
+LN2_HI, LN2_LO = F(0.693359375), F(-2.12194440e-4)
+EXP_POLY = [F(c) for c in (1.9875691e-4, 1.3981999e-3, 8.333452e-3, 4.1665796e-2, 1.6666665e-1, 5.0000001e-1)]
 
 DTYPES = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "I32": np.int32, "F16": np.float16, "U8": np.uint8}
+
+
+def exp_f32(x):
+    """e^x within 2 ulp, bit for bit the Rust rasterizer's exp_f32 (float32 in, float32 out)."""
+    x = np.fmin(np.fmax(x, EXP_LO), EXP_HI)
+    n = (x * LOG2_E + ROUND_MAGIC) - ROUND_MAGIC
+    r = (x - n * LN2_HI) - n * LN2_LO
+    z = r * r
+    y = np.full_like(r, EXP_POLY[0])
+    for c in EXP_POLY[1:]:
+        y = y * r + c
+    y = (y * z + r) + F(1.0)
+    scale = ((n + F(127.0)) * F(8388608.0)).astype(np.int32).view(np.float32)
+    return y * scale
 
 
 def read_safetensors(path):
@@ -148,8 +170,7 @@ def composite_tile(xs, ys, g, idx):
         dx = x - cx[sel][None, :]
         dy = y - cy[sel][None, :]
         q = ca[sel] * dx * dx + cb2[sel] * dx * dy + cc[sel] * dy * dy
-        with np.errstate(over="ignore"):
-            al = np.minimum(op[sel] * np.exp(F(-0.5) * q), MAX_ALPHA)
+        al = np.fmin(op[sel] * exp_f32(F(-0.5) * q), MAX_ALPHA)
         al[q > qc[sel]] = 0
         contrib = al >= MIN_ALPHA
         fac = np.where(contrib, F(1.0) - al, F(1.0))
