@@ -9,17 +9,21 @@
 //! `q = d^T Sigma'^-1 d`; contributions with `alpha_i < 1/255` are skipped; Gaussians are
 //! composited front to back by `t_z`, and a pixel stops before the contribution that would
 //! bring its transmittance `T (1 - alpha_i)` below 1e-4. Output: `D = sum T_i alpha_i t_z,i`
-//! and `A = sum T_i alpha_i`.
+//! and `A = sum T_i alpha_i`. `exp` is [`exp_f32`] (within 2 ulp of the correctly rounded
+//! `e^x`, plain f32 mul/add), so scalar and vector code evaluate the rule bit for bit alike;
+//! `envs/python/tools/rasterize_numpy.py` is a NumPy copy of the forward.
 //!
 //! Speed: each splat gets a pixel box (the ellipse `q <= Q` of its conic, with `Q` above the
 //! cut by more than f32 rounding of `q`), outside which `q > q_cut`, so `alpha` is 0 there by
-//! the rule's own evaluation and the cull never changes a result. Splats are binned into
-//! 16x16-pixel tiles by that box; tiles render in parallel, splat-major: each splat visits the
-//! rows and 8-pixel groups of its box whose pixels still composite, `q` for the 8 lanes at once
-//! (AVX where the CPU has it, else the same operations in scalar code: bit-identical, no FMA),
-//! and the lanes it does not cut take exactly the scalar rule's step. A tile stops when all its
-//! pixels have. The backward reuses the forward's binning ([`render_depth_saved`]), replays the
-//! tile loop recording each pixel's contributions, then walks them back to front.
+//! the rule's own evaluation and the cull never changes a result. Splats are sorted (radix, by
+//! depth then index) and binned into 16x16-pixel tiles by that box; tiles render in parallel,
+//! splat-major: each splat visits the rows and 8-pixel groups of its box whose pixels still
+//! composite and takes the rule's step on the 8 lanes at once (AVX2 where the CPU has it, else
+//! the same operations in scalar code: bit-identical, no FMA). A tile stops when all its pixels
+//! have. The backward reuses the forward's binning ([`render_depth_saved`]), replays the tile
+//! loop recording each pixel's contributions, walks them back to front, and runs the chain
+//! rule only for splats that got a gradient. `cargo bench -p geopredict-policy --bench
+//! rasterizer` times it on a voxel-grid scene of the paper's size.
 
 use rayon::prelude::*;
 
