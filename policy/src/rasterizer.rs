@@ -21,8 +21,9 @@
 //! composite and takes the rule's step on the 8 lanes at once (AVX2 where the CPU has it, else
 //! the same operations in scalar code: bit-identical, no FMA). A tile stops when all its pixels
 //! have. The backward reuses the forward's binning ([`render_depth_saved`]), replays the tile
-//! loop recording each pixel's contributions, walks them back to front, and runs the chain
-//! rule only for splats that got a gradient. `cargo bench -p geopredict-policy --bench
+//! loop recording the contributions splat by splat in one flat buffer, walks it backwards
+//! (each pixel's contributions back to front), and runs the chain rule only for splats that
+//! got a gradient. `cargo bench -p geopredict-policy --bench
 //! rasterizer` times it on a voxel-grid scene of the paper's size.
 
 use rayon::prelude::*;
@@ -470,8 +471,15 @@ struct TileState {
     remaining: u32,
 }
 
-/// One contribution to a pixel: position in the tile list, `alpha`, `T` before it.
-type Contribution = (u32, f32, f32);
+/// One contribution of a splat to a pixel, as the backward records them: the pixel (in the
+/// tile, `row * 16 + col`), the splat's position in the tile list, `alpha`, `T` before it.
+#[derive(Debug, Clone, Copy)]
+struct Contribution {
+    px: u32,
+    pos: u32,
+    alpha: f32,
+    t: f32,
+}
 
 /// What one splat did to one 8-pixel group: lanes that stopped, lanes it contributed to, and
 /// (recording) their alpha and transmittance before it.
@@ -607,7 +615,7 @@ macro_rules! tile_loop {
             list: &[u32],
             (tx0, ty0): (usize, usize),
             st: &mut TileState,
-            rec: &mut [Vec<Contribution>],
+            rec: &mut Vec<Contribution>,
         ) {
             let mut xs = [[0.0f32; LANES]; GROUPS];
             for (g, lane) in xs.iter_mut().enumerate() {
@@ -647,7 +655,8 @@ macro_rules! tile_loop {
                             while m != 0 {
                                 let l = m.trailing_zeros() as usize;
                                 m &= m - 1;
-                                rec[gi * LANES + l].push((pos as u32, step.alpha[l], step.t[l]));
+                                let px = (gi * LANES + l) as u32;
+                                rec.push(Contribution { px, pos: pos as u32, alpha: step.alpha[l], t: step.t[l] });
                             }
                         }
                     }
@@ -681,7 +690,7 @@ fn run_tile<const REC: bool>(
     (h, w): (usize, usize),
     grad: Option<&[f32]>,
     simd: bool,
-    rec: &mut [Vec<Contribution>],
+    rec: &mut Vec<Contribution>,
 ) -> TileState {
     let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
     let mut st = TileState {
@@ -715,7 +724,7 @@ fn run_tile<const REC: bool>(
 
 fn forward(b: &Binned, (h, w): (usize, usize), simd: bool) -> DepthRender {
     let rendered: Vec<TileState> =
-        (0..b.tiles()).into_par_iter().map(|tile| run_tile::<false>(b, tile, (h, w), None, simd, &mut [])).collect();
+        (0..b.tiles()).into_par_iter().map(|tile| run_tile::<false>(b, tile, (h, w), None, simd, &mut Vec::new())).collect();
     let mut out = DepthRender { depth: vec![0.0; h * w], alpha: vec![0.0; h * w] };
     for (tile, st) in rendered.iter().enumerate() {
         let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
@@ -783,55 +792,58 @@ impl ForwardState {
 fn backward(b: &Binned, g: &Gaussians, cam: &Camera, grad_depth: &[f32], simd: bool) -> GaussianGrads {
     let (h, w) = (cam.height, cam.width);
     assert_eq!(grad_depth.len(), h * w, "grad_depth must be [height, width]");
-    // Per tile: the forward again (pixels with a gradient only), recording each pixel's
-    // contributions; then per pixel, back to front, the screen-space gradients of the splats,
-    // summed per tile in pixel order and merged over tiles in tile order.
+    // Per tile: the forward again (pixels with a gradient only), recording the contributions
+    // splat by splat; then the record backwards, which visits each pixel's contributions back
+    // to front (a splat's entries together), giving the screen-space gradients of the splats.
     let per_tile: Vec<Vec<(u32, ScreenGrad)>> = (0..b.tiles())
         .into_par_iter()
-        .map_init(
-            || vec![Vec::<Contribution>::new(); TILE_PIXELS],
-            |rec, tile| {
-                rec.iter_mut().for_each(Vec::clear);
-                run_tile::<true>(b, tile, (h, w), Some(grad_depth), simd, rec);
-                let list = b.list(tile);
-                let last = rec.iter().filter_map(|r| r.last().map(|c| c.0 as usize + 1)).max().unwrap_or(0);
-                let mut acc = vec![ScreenGrad::default(); last];
-                let mut touched = vec![false; last];
-                let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
-                for lr in 0..TILE.min(h - ty0) {
-                    for lc in 0..TILE.min(w - tx0) {
-                        let (r, c) = (ty0 + lr, tx0 + lc);
-                        let gd = grad_depth[r * w + c];
-                        let (x, y) = (c as f32 + 0.5, r as f32 + 0.5);
-                        // Back to front: suffix = sum over later contributions of T_j a_j d_j.
-                        let mut suffix = 0.0f32;
-                        for &(pos, a, t_i) in rec[lr * TILE + lc].iter().rev() {
-                            let s = &b.prims[list[pos as usize] as usize];
-                            touched[pos as usize] = true;
-                            let e = &mut acc[pos as usize];
-                            e.depth += gd * t_i * a;
-                            let d_alpha = gd * (t_i * s.depth - suffix / (1.0 - a));
-                            suffix += t_i * a * s.depth;
-                            if s.opacity * 1.0 >= MAX_ALPHA && a >= MAX_ALPHA {
-                                continue; // capped: alpha does not move
-                            }
-                            let gauss = a / s.opacity;
-                            e.opacity += d_alpha * gauss;
-                            // alpha = o exp(-q/2): d alpha / d q = -alpha / 2.
-                            let d_q = -0.5 * a * d_alpha;
-                            let (dx, dy) = (x - s.cx, y - s.cy);
-                            e.conic[0] += d_q * dx * dx;
-                            e.conic[1] += d_q * 2.0 * dx * dy;
-                            e.conic[2] += d_q * dy * dy;
-                            // q depends on the centre through dx, dy (b2 = 2 b exactly).
-                            e.center[0] += -d_q * (2.0 * s.a * dx + s.b2 * dy);
-                            e.center[1] += -d_q * (s.b2 * dx + 2.0 * s.c * dy);
-                        }
-                    }
+        .map_init(Vec::<Contribution>::new, |rec, tile| {
+            rec.clear();
+            run_tile::<true>(b, tile, (h, w), Some(grad_depth), simd, rec);
+            let list = b.list(tile);
+            let (tx0, ty0) = ((tile % b.tiles_x) * TILE, (tile / b.tiles_x) * TILE);
+            let mut gd = [0.0f32; TILE_PIXELS];
+            for lr in 0..TILE.min(h - ty0) {
+                for lc in 0..TILE.min(w - tx0) {
+                    gd[lr * TILE + lc] = grad_depth[(ty0 + lr) * w + tx0 + lc];
                 }
-                (0..last).filter(|&pos| touched[pos]).map(|pos| (list[pos], acc[pos])).collect()
-            },
-        )
+            }
+            // Per pixel: the sum over later contributions of T_j a_j d_j.
+            let mut suffix = [0.0f32; TILE_PIXELS];
+            let mut out: Vec<(u32, ScreenGrad)> = Vec::new();
+            let mut i = rec.len();
+            while i > 0 {
+                let pos = rec[i - 1].pos;
+                let s = &b.prims[list[pos as usize] as usize];
+                let mut e = ScreenGrad::default();
+                while i > 0 && rec[i - 1].pos == pos {
+                    i -= 1;
+                    let Contribution { px, alpha: a, t: t_i, .. } = rec[i];
+                    let px = px as usize;
+                    let gd = gd[px];
+                    let (x, y) = ((tx0 + px % TILE) as f32 + 0.5, (ty0 + px / TILE) as f32 + 0.5);
+                    e.depth += gd * t_i * a;
+                    let d_alpha = gd * (t_i * s.depth - suffix[px] / (1.0 - a));
+                    suffix[px] += t_i * a * s.depth;
+                    if s.opacity * 1.0 >= MAX_ALPHA && a >= MAX_ALPHA {
+                        continue; // capped: alpha does not move
+                    }
+                    let gauss = a / s.opacity;
+                    e.opacity += d_alpha * gauss;
+                    // alpha = o exp(-q/2): d alpha / d q = -alpha / 2.
+                    let d_q = -0.5 * a * d_alpha;
+                    let (dx, dy) = (x - s.cx, y - s.cy);
+                    e.conic[0] += d_q * dx * dx;
+                    e.conic[1] += d_q * 2.0 * dx * dy;
+                    e.conic[2] += d_q * dy * dy;
+                    // q depends on the centre through dx, dy (b2 = 2 b exactly).
+                    e.center[0] += -d_q * (2.0 * s.a * dx + s.b2 * dy);
+                    e.center[1] += -d_q * (s.b2 * dx + 2.0 * s.c * dy);
+                }
+                out.push((list[pos as usize], e));
+            }
+            out
+        })
         .collect();
     let mut screen = vec![ScreenGrad::default(); b.prims.len()];
     for (k, sg) in per_tile.into_iter().flatten() {
