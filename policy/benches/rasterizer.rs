@@ -10,7 +10,8 @@
 //! difference from the Rust depth. RASTER_BENCH_ONLY=paper (or tiny) runs one count only.
 //!
 //! `cargo bench -p geopredict-policy --bench rasterizer`; times are wall clock, so other load on
-//! the machine shows in them (the minimum is printed beside the median).
+//! the machine shows in them (the minimum is printed beside the median, and the CPU time of
+//! all threads per run, which such load hardly changes).
 
 use geopredict_policy::rasterizer::{
     render_depth, render_depth_backward, render_depth_saved, Camera, Gaussians,
@@ -127,9 +128,19 @@ fn grad_depth(cam: &Camera) -> Vec<f32> {
     (0..cam.height * cam.width).map(|i| 0.5 + 0.5 * ((i % cam.width) as f32 * 0.05 + (i / cam.width) as f32 * 0.03).sin()).collect()
 }
 
-/// Median and minimum wall time of `iters` runs after a warm-up, in ms.
-fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64) {
+/// CPU time of all this process's threads so far, in ns (Linux schedstat; 0 elsewhere).
+fn cpu_ns() -> u64 {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return 0 };
+    dir.filter_map(|e| std::fs::read_to_string(e.ok()?.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<u64>().ok())
+        .sum()
+}
+
+/// Median and minimum wall time of `iters` runs after a warm-up, and the mean CPU time (all
+/// threads) of a run, in ms. Other load on the machine stretches wall time, hardly CPU time.
+fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
     f(); // warm-up
+    let cpu0 = cpu_ns();
     let mut ms: Vec<f64> = (0..iters)
         .map(|_| {
             let t0 = Instant::now();
@@ -137,8 +148,9 @@ fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64) {
             t0.elapsed().as_secs_f64() * 1e3
         })
         .collect();
+    let cpu = (cpu_ns() - cpu0) as f64 / 1e6 / iters as f64;
     ms.sort_by(f64::total_cmp);
-    (ms[ms.len() / 2], ms[0])
+    (ms[ms.len() / 2], ms[0], cpu)
 }
 
 fn save_scene(g: &Gaussians, cam: &Camera, grad: &[f32], path: &Path) -> anyhow::Result<()> {
@@ -221,11 +233,11 @@ fn main() -> anyhow::Result<()> {
         let separate = time_ms(iters, || {
             std::hint::black_box((render_depth(&g, &cam), render_depth_backward(&g, &cam, &grad)));
         });
-        println!("  forward {:.1} ms (min {:.1})", fwd.0, fwd.1);
-        println!("  forward + backward {:.1} ms (min {:.1}; render_depth_saved + backward)", fwd_bwd.0, fwd_bwd.1);
+        println!("  forward {:.1} ms (min {:.1}, cpu {:.1})", fwd.0, fwd.1, fwd.2);
+        println!("  forward + backward {:.1} ms (min {:.1}, cpu {:.1}; render_depth_saved + backward)", fwd_bwd.0, fwd_bwd.1, fwd_bwd.2);
         println!(
-            "  forward + backward {:.1} ms (min {:.1}; render_depth + render_depth_backward, binning twice)",
-            separate.0, separate.1
+            "  forward + backward {:.1} ms (min {:.1}, cpu {:.1}; render_depth + render_depth_backward, binning twice)",
+            separate.0, separate.1, separate.2
         );
         if name == "paper" {
             let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
