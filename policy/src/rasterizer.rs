@@ -197,13 +197,14 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 /// ln 2 in two parts (Cody-Waite): `n * LN2_HI` is exact for the `n` that occur.
 const LN2_HI: f32 = 0.693_359_375;
 const LN2_LO: f32 = -2.121_944_4e-4;
-/// exp(r) ~ 1 + r + r^2 P(r) on [-ln2/2, ln2/2] (the Cephes expf coefficients).
-const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+/// exp(r) ~ 1 + r + r^2 P(r) on [-ln2/2, ln2/2], P the Taylor series' 1/2 + r/6 + ... + r^5/7!
+/// (highest first, for Horner): the truncation is below r^8/8! < 6e-9 relative.
+const EXP_POLY: [f32; 6] = [1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5];
 
 /// `e^x` in f32 within about 1 ulp (of the correctly rounded value) for `x` in [-87, 88]
 /// (clamped there: outside it alpha is far below 1/255 or capped at 0.99 either way), from
 /// mul, add and a float-to-int conversion only, no FMA: the rule's `exp`, so that the 8-lane
-/// tile loop ([`exp_avx2`]: the same operations) and this agree bit for bit.
+/// tile loop (`exp_avx2`: the same operations) and this agree bit for bit.
 #[inline(always)]
 pub fn exp_f32(x: f32) -> f32 {
     let x = x.max(EXP_LO).min(EXP_HI);

@@ -35,13 +35,13 @@ MAX_ALPHA = F(0.99)
 MIN_ALPHA = F(1.0) / F(255.0)
 MIN_T = F(1e-4)
 TILE = 16
-# The rule's exp (exp_f32 in rasterizer.rs): Cody-Waite reduction and the Cephes polynomial,
+# The rule's exp (exp_f32 in rasterizer.rs): Cody-Waite reduction and a Taylor polynomial,
 # float32 mul/add only, so that it rounds exactly as the Rust code does.
 EXP_LO, EXP_HI = F(-87.0), F(88.0)
 ROUND_MAGIC = F(12582912.0)
 LOG2_E = F(1.4426950408889634)
 LN2_HI, LN2_LO = F(0.693359375), F(-2.12194440e-4)
-EXP_POLY = [F(c) for c in (1.9875691e-4, 1.3981999e-3, 8.333452e-3, 4.1665796e-2, 1.6666665e-1, 5.0000001e-1)]
+EXP_POLY = [F(1.0) / F(d) for d in (5040.0, 720.0, 120.0, 24.0, 6.0, 2.0)]
 
 DTYPES = {"F32": np.float32, "F64": np.float64, "I64": np.int64, "I32": np.int32, "F16": np.float16, "U8": np.uint8}
 
