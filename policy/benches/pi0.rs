@@ -145,7 +145,7 @@ fn main() -> anyhow::Result<()> {
             with_depth.push(t.elapsed().as_secs_f64() * 1e3);
         }
         let mean = with_depth.iter().sum::<f64>() / with_depth.len() as f64;
-        println!("  with --predicted-depth (2 cameras 224x224): chunk {} = +{:.1} ms", stats(&with_depth), mean - ms);
+        println!("  with --predicted-depth (2 cameras 224x224): chunk {} ({:+.1} ms)", stats(&with_depth), mean - ms);
         std::fs::remove_dir_all(&dir)?;
     }
     println!("peak memory (VmHWM) after GeoPredict: {:.1} MiB", vm_hwm_mib());

@@ -4,8 +4,8 @@
 //! in front of the table). Times the forward (`render_depth`) and forward + backward
 //! (`render_depth_saved` + `backward`, and `render_depth` + `render_depth_backward`), median
 //! of RASTER_BENCH_ITERS (default 10), at the paper's count (40x40x25 x 4 + 512 = 160,512) and
-//! at a tiny one (10x10x6 x 4 + 512 = 2,912). Writes the paper scene as a `render-depth`
-//! input file; with RASTER_BENCH_PYTHON set to a python with numpy, runs
+//! at the tiny GeoPredict config's (0.2 m voxels: 8x8x5 x 4 + 512 = 1,792). Writes the paper
+//! scene as a `render-depth` input file; with RASTER_BENCH_PYTHON set to a python with numpy, runs
 //! envs/python/tools/rasterize_numpy.py on it and prints its forward time and its largest
 //! difference from the Rust depth. RASTER_BENCH_ONLY=paper (or tiny) runs one count only.
 //!
@@ -208,7 +208,7 @@ fn main() -> anyhow::Result<()> {
     println!("rasterizer bench: 224x224, f=270, {iters} iterations (median), threads={}", rayon::current_num_threads());
     // RASTER_BENCH_ONLY=paper or tiny runs one of them.
     let only = std::env::var("RASTER_BENCH_ONLY").unwrap_or_default();
-    for (name, n) in [("paper", [40, 40, 25]), ("tiny", [10, 10, 6])] {
+    for (name, n) in [("paper", [40, 40, 25]), ("tiny", [8, 8, 5])] {
         if !only.is_empty() && only != name {
             continue;
         }
