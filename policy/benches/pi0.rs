@@ -61,7 +61,7 @@ fn camera(name: &str, side: f32) -> CameraGeometry {
 }
 
 /// Prefix and expert steps of one sample, then whole chunks via `infer` at batch 1.
-fn one_sample(policy: &mut Pi0Policy, label: &str, iters: usize) -> anyhow::Result<f64> {
+fn one_sample(policy: &mut Pi0Policy, label: &str, iters: usize) -> anyhow::Result<()> {
     let one = [obs(0)];
     policy.infer(&one)?; // warm-up
     let (mut prefix_ms, mut steps_ms, mut chunk_ms) = (Vec::new(), Vec::new(), Vec::new());
@@ -78,7 +78,7 @@ fn one_sample(policy: &mut Pi0Policy, label: &str, iters: usize) -> anyhow::Resu
         chunk_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     println!("{label}: prefix {}, 10 expert steps {}, chunk via infer {}", stats(&prefix_ms), stats(&steps_ms), stats(&chunk_ms));
-    Ok(chunk_ms.iter().sum::<f64>() / chunk_ms.len() as f64)
+    Ok(())
 }
 
 fn pi0_dir() -> PathBuf {
@@ -93,19 +93,7 @@ fn main() -> anyhow::Result<()> {
     println!("pi0 tiny (golden config), {iters} iterations, threads={}", rayon_threads());
     // The prefix (SigLIP on both cameras + the LM pass filling the KV cache) and the 10 expert
     // steps, timed apart on one sample: `infer` runs exactly this per sample, samples in parallel.
-    let one = [obs(0)];
-    policy.infer(&one)?; // warm-up
-    let (mut prefix_ms, mut steps_ms) = (Vec::new(), Vec::new());
-    for _ in 0..iters {
-        let t0 = Instant::now();
-        let inputs = policy.inputs(&one)?;
-        let st = policy.model.prepare_compact(&inputs)?;
-        let t1 = Instant::now();
-        let _ = policy.model.denoise(&st, &policy.noise(&one)?)?.to_vec3::<f32>()?;
-        prefix_ms.push((t1 - t0).as_secs_f64() * 1e3);
-        steps_ms.push(t1.elapsed().as_secs_f64() * 1e3);
-    }
-    println!("one sample: prefix {}, 10 expert steps {}", stats(&prefix_ms), stats(&steps_ms));
+    one_sample(&mut policy, "pi0, one sample", iters)?;
     for b in [1usize, 2] {
         let batch: Vec<_> = (0..b as u64).map(obs).collect();
         policy.infer(&batch)?; // warm-up
@@ -120,33 +108,54 @@ fn main() -> anyhow::Result<()> {
     }
     println!("peak memory (VmHWM): {:.1} MiB", vm_hwm_mib());
 
-    // GeoPredict beside pi0, same weights, same run.
-    let pi0_ms = one_sample(&mut policy, "pi0", iters)?;
+    // GeoPredict beside pi0, same weights, chunks interleaved (pi0, paper grid, small grid,
+    // pi0, ...) so that drift in this machine's speed hits all three alike.
     let tmp = std::env::temp_dir().join(format!("geopredict-bench-{}", std::process::id()));
-    for (label, geo) in [
-        ("geopredict, paper grid (716 extra tokens)", GeoConfig::paper()),
-        ("geopredict, 2x2x2 grid (24 extra tokens)", GeoConfig { voxel_size: 0.2, ..GeoConfig::paper() }),
+    let mut rows: Vec<(&str, Pi0Policy, Vec<f64>)> = vec![("pi0", policy, Vec::new())];
+    for (label, name, geo) in [
+        ("geopredict, paper grid (716 extra tokens)", "paper", GeoConfig::paper()),
+        ("geopredict, 2x2x2 grid (24 extra tokens)", "small", GeoConfig { voxel_size: 0.2, ..GeoConfig::paper() }),
     ] {
-        let dir = tmp.join(label.split(',').nth(1).unwrap_or("x").trim().replace(' ', "_"));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&tmp)?;
+        let dir = tmp.join(name);
         geopredict_policy::train::init_geopredict(&pi0_dir(), &dir, &geo, 0)?;
-        let mut geo_policy = Pi0Policy::load(&dir)?;
-        geo_policy.tokenizer = Some(Tokenizer::from_bytes(&fixture::tiny_model_bytes())?);
-        let ms = one_sample(&mut geo_policy, label, iters)?;
-        println!("  extra over pi0: {:.1} ms per chunk ({:+.0} %)", ms - pi0_ms, 100.0 * (ms / pi0_ms - 1.0));
-        geo_policy.predict_depth = true;
-        let one = [obs(0)];
-        geo_policy.infer(&one)?;
+        let mut p = Pi0Policy::load(&dir)?;
+        p.tokenizer = Some(Tokenizer::from_bytes(&fixture::tiny_model_bytes())?);
+        rows.push((label, p, Vec::new()));
+    }
+    std::fs::remove_dir_all(&tmp)?;
+    let one = [obs(0)];
+    for (_, p, _) in rows.iter_mut() {
+        p.infer(&one)?; // warm-up
+    }
+    for _ in 0..iters {
+        for (_, p, ms) in rows.iter_mut() {
+            let t = Instant::now();
+            p.infer(&one)?;
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    let mean = |ms: &[f64]| ms.iter().sum::<f64>() / ms.len() as f64;
+    let min = |ms: &[f64]| ms.iter().copied().fold(f64::INFINITY, f64::min);
+    let (pi0_mean, pi0_min) = (mean(&rows[0].2), min(&rows[0].2));
+    for (label, p, ms) in rows.iter_mut() {
+        println!(
+            "{label}: chunk {} = {:+.1} ms mean ({:+.0} %), {:+.1} ms min over pi0",
+            stats(ms),
+            mean(ms) - pi0_mean,
+            100.0 * (mean(ms) / pi0_mean - 1.0),
+            min(ms) - pi0_min
+        );
+        if p.model.geo.is_none() {
+            continue;
+        }
+        p.predict_depth = true;
         let mut with_depth = Vec::new();
         for _ in 0..iters.min(5) {
             let t = Instant::now();
-            geo_policy.infer(&one)?;
+            p.infer(&one)?;
             with_depth.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        let mean = with_depth.iter().sum::<f64>() / with_depth.len() as f64;
-        println!("  with --predicted-depth (2 cameras 224x224): chunk {} ({:+.1} ms)", stats(&with_depth), mean - ms);
-        std::fs::remove_dir_all(&dir)?;
+        println!("  with --predicted-depth (2 cameras 224x224): chunk {} ({:+.1} ms)", stats(&with_depth), mean(&with_depth) - mean(ms));
     }
     println!("peak memory (VmHWM) after GeoPredict: {:.1} MiB", vm_hwm_mib());
     let f = Config::pi0_paper().flops_per_chunk();
