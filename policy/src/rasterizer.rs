@@ -368,7 +368,7 @@ fn radix_sort(mut a: Vec<(u32, u32)>) -> Vec<(u32, u32)> {
         for &(k, _) in &a {
             count[((k >> shift) & 2047) as usize] += 1;
         }
-        if count.iter().any(|&c| c == a.len()) {
+        if count.contains(&a.len()) {
             continue;
         }
         let mut sum = 0;

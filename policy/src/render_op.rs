@@ -75,7 +75,7 @@ pub fn workspace_mask(depth: &[f32], camera: &Camera, cam_to_world: &[[f32; 4]; 
         .iter()
         .enumerate()
         .map(|(i, &d)| {
-            if !(d > 0.0) {
+            if d.is_nan() || d <= 0.0 {
                 return 0.0;
             }
             let (r, c) = ((i / camera.width) as f32, (i % camera.width) as f32);

@@ -53,7 +53,7 @@ pub fn refine_voxels(cfg: &GeoConfig, points: &[[f32; 3]]) -> Vec<usize> {
             let mut idx = [0usize; 3];
             for a in 0..3 {
                 let u = (p[a] - cfg.workspace_min[a]) / cfg.voxel_size;
-                if !(u >= 0.0) || u >= f[a] as f32 {
+                if u.is_nan() || u < 0.0 || u >= f[a] as f32 {
                     return None;
                 }
                 idx[a] = (u.floor() as usize).min(f[a] - 1);
@@ -72,8 +72,8 @@ pub fn voxel_centres(cfg: &GeoConfig, voxels: &[usize], dev: &Device) -> Result<
     let mut c = Vec::with_capacity(voxels.len() * 3);
     for &n in voxels {
         let idx = [n / (f[1] * f[2]), (n / f[2]) % f[1], n % f[2]];
-        for a in 0..3 {
-            c.push(cfg.workspace_min[a] + (idx[a] as f32 + 0.5) * cfg.voxel_size);
+        for (min, i) in cfg.workspace_min.iter().zip(idx) {
+            c.push(min + (i as f32 + 0.5) * cfg.voxel_size);
         }
     }
     Tensor::from_vec(c, (voxels.len(), 3), dev)
