@@ -25,21 +25,13 @@ pub fn unpack(params: &[f32]) -> Gaussians {
     g
 }
 
-fn contiguous_f32(storage: &CpuStorage, layout: &Layout) -> Result<Vec<f32>> {
-    let data = storage.as_slice::<f32>()?;
-    match layout.contiguous_offsets() {
-        Some((a, b)) => Ok(data[a..b].to_vec()),
-        None => candle_core::bail!("render_depth needs contiguous f32 Gaussians"),
-    }
-}
-
 impl CustomOp1 for RenderDepth {
     fn name(&self) -> &'static str {
         "render-depth"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = unpack(&contiguous_f32(storage, layout)?);
+        let g = unpack(crate::fastmath::contiguous_f32(storage, layout, self.name())?);
         let out = rasterizer::render_depth(&g, &self.camera);
         Ok((CpuStorage::F32(out.depth), Shape::from((self.camera.height, self.camera.width))))
     }

@@ -107,6 +107,8 @@ pub struct VoxelDecoder {
     up: Vec<Lin>,
     head: Lin,
     refine: Mlp,
+    /// Centres of every fine voxel `[fine, 3]`, in index order (fixed by the config).
+    centres: Tensor,
 }
 
 impl VoxelDecoder {
@@ -120,6 +122,7 @@ impl VoxelDecoder {
             up,
             head: Lin::new(c, cfg.gaussians_per_voxel * GAUSSIAN_PARAMS, true, vb.pp("gaussian_head"))?,
             refine: Mlp::new(c, c, cfg.refine_gaussians * GAUSSIAN_PARAMS, vb.pp("refine"))?,
+            centres: voxel_centres(cfg, &(0..cfg.num_fine_voxels()).collect::<Vec<_>>(), vb.device())?,
         })
     }
 
@@ -143,10 +146,8 @@ impl VoxelDecoder {
 
     /// `G^init`: `N_G` Gaussians per fine voxel, `[fine * N_G, 11]`.
     pub fn gaussians(&self, features: &Tensor) -> Result<Tensor> {
-        let all: Vec<usize> = (0..self.cfg.num_fine_voxels()).collect();
-        let centres = voxel_centres(&self.cfg, &all, features.device())?;
         let raw = self.head.forward(features)?;
-        activate(&raw, &centres, self.cfg.gaussians_per_voxel, self.cfg.voxel_size, self.cfg.voxel_size)
+        activate(&raw, &self.centres, self.cfg.gaussians_per_voxel, self.cfg.voxel_size, self.cfg.voxel_size)
     }
 
     /// `G^refine`: `N_G'` more Gaussians for each listed voxel, `[len * N_G', 11]`.
