@@ -50,13 +50,39 @@ def load_init_states(path):
     return data
 
 
+def _demo_names(data):
+    return sorted((k for k in data.keys() if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+
+
+def identify_demo_file(benchmark_name, path):
+    """(task index, demo names) of a LIBERO `*_demo.hdf5`: matched by the BDDL file it was
+    recorded from (`data.attrs["bddl_file_name"]`), else by its file name (`<task>_demo.hdf5`)."""
+    import h5py
+
+    suite = _suite(benchmark_name)
+    with h5py.File(path, "r") as f:
+        if "data" not in f:
+            raise ValueError(f"{path}: no 'data' group: not a LIBERO demonstration file")
+        data = f["data"]
+        bddl = os.path.basename(str(data.attrs.get("bddl_file_name", "")))
+        demos = _demo_names(data)
+    stem = os.path.basename(path)
+    for suffix in (".hdf5", "_demo"):
+        stem = stem[: -len(suffix)] if stem.endswith(suffix) else stem
+    for i in range(suite.get_num_tasks()):
+        task = suite.get_task(i)
+        if (bddl and task.bddl_file == bddl) or task.name == stem:
+            return i, demos
+    raise ValueError(f"{path} matches no task of {benchmark_name} (bddl_file_name {bddl!r}, file name {stem!r})")
+
+
 class LiberoTaskEnv:
     """One LIBERO task in one OffScreenRenderEnv, reset per episode to a fixed init state."""
 
     def __init__(self, benchmark_name, task_index, render_size, cameras, hard_reset, fast_render,
                  init_states_file=None):
         from libero.libero import get_libero_path
-        from libero.libero.envs import OffScreenRenderEnv
+        from libero.libero.envs.env_wrapper import ControlEnv
 
         suite = _suite(benchmark_name)
         if not 0 <= task_index < suite.get_num_tasks():
@@ -73,19 +99,36 @@ class LiberoTaskEnv:
         bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
         self.cameras = list(cameras)
         self.render_size = render_size
-        self.env = OffScreenRenderEnv(
+        # LIBERO's OffScreenRenderEnv is ControlEnv with an offscreen renderer; with no cameras
+        # (the expert's render-free runs) nothing is rendered at all. Physics is the same.
+        rendering = bool(self.cameras)
+        self.env = ControlEnv(
             bddl_file_name=bddl,
-            camera_names=self.cameras,
+            has_renderer=False,
+            has_offscreen_renderer=rendering,
+            use_camera_obs=rendering,
+            camera_names=self.cameras or ["agentview"],
             camera_heights=render_size,
             camera_widths=render_size,
-            camera_depths=True,
+            camera_depths=rendering,
             hard_reset=hard_reset,
         )
-        if fast_render:
+        if fast_render and rendering:
             self._fast_render()
         sim = self.env.sim
         self.joint_ids = [sim.model.joint_name2id(f"robot0_joint{i}") for i in range(1, 8)]
         self.obs = None
+        self.expert = None
+
+    def expert_plan_error(self):
+        """Why the scripted expert cannot plan this task, or None when it can."""
+        import libero_expert
+
+        try:
+            libero_expert.parse_goals(self.env.env)
+        except libero_expert.PlanError as e:
+            return str(e)
+        return None
 
     def _fast_render(self):
         """Planar reflections and MSAA off: 3x faster, pixels change slightly (a protocol choice)."""
@@ -116,6 +159,43 @@ class LiberoTaskEnv:
                 if hasattr(robot.gripper, "current_action"):
                     robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         self.obs = self.env.set_init_state(self.init_states[init_state_index])
+        self.expert = None
+
+    def start_expert(self, seed, noise_std, randomize):
+        """Builds this episode's expert from the current (settled) state."""
+        import libero_expert
+
+        self.expert = libero_expert.Expert(self.env, seed=seed, noise_std=noise_std, randomize=randomize)
+
+    def expert_step(self):
+        """One step chosen by the expert: (done, label, executed, phase)."""
+        if self.expert is None:
+            raise RuntimeError("expert step without an expert: the reset did not ask for one")
+        phase = self.expert.phase
+        label, executed = self.expert.act()
+        done = self.step(executed)
+        return done, np.asarray(label, dtype=np.float64), np.asarray(executed, dtype=np.float64), phase
+
+    def load_demo(self, path, demo_index):
+        """(name, states [T, D], actions [T, 7]) of one demo of a LIBERO HDF5 file."""
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            names = _demo_names(f["data"])
+            if not 0 <= demo_index < len(names):
+                raise ValueError(f"{path} has {len(names)} demos; demo index {demo_index} is out of range")
+            g = f["data"][names[demo_index]]
+            states = np.ascontiguousarray(g["states"][()], dtype=np.float64)
+            actions = np.ascontiguousarray(g["actions"][()], dtype=np.float64)
+        want = self.env.sim.get_state().flatten().shape[0]
+        if states.ndim != 2 or states.shape[1] != want or actions.shape != (states.shape[0], 7):
+            raise ValueError(f"{path} {names[demo_index]}: states {states.shape} and actions {actions.shape} do not fit "
+                             f"this task's env (state size {want}, 7-D actions): a file of another task or LIBERO version?")
+        return names[demo_index], states, actions
+
+    def set_state(self, state):
+        """Sets a recorded flattened MuJoCo state (as LIBERO's replay does) and refreshes the obs."""
+        self.obs = self.env.set_init_state(state)
 
     def step(self, action):
         self.obs, _reward, done, _info = self.env.step(action)
@@ -148,4 +228,5 @@ class LiberoTaskEnv:
             "gripper_qpos": obs["robot0_gripper_qpos"],
             "joint_pos": obs["robot0_joint_pos"],
             "keypoints": np.ascontiguousarray(keypoints, dtype=np.float64),
+            "sim_state": np.ascontiguousarray(sim.get_state().flatten(), dtype=np.float64),
         }

@@ -40,12 +40,12 @@ pub fn read_frame<R: Read, T: DeserializeOwned>(r: &mut R) -> Result<Option<T>> 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::messages::{StepRequest, ToWorker};
+    use crate::messages::{StepActions, StepRequest, ToWorker};
 
     #[test]
     fn frames_round_trip_and_end_cleanly() {
         let msgs = vec![
-            ToWorker::Step(StepRequest { actions: vec![vec![0.0, 1.0, -1.0]], observe_each_step: true }),
+            ToWorker::Step(StepRequest { actions: StepActions::Given(vec![vec![0.0, 1.0, -1.0]]), observe_each_step: true }),
             ToWorker::Shutdown,
         ];
         let mut buf = Vec::new();

@@ -10,10 +10,11 @@ use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArray
 use pyo3::prelude::*;
 use pyo3::types::{PyList, PyModule};
 
-use crate::messages::{CameraObs, EnvSpec, Observation, TaskInfo};
+use crate::messages::{CameraObs, EnvSpec, ExpertSpec, ExpertStep, Observation, TaskInfo};
 use crate::pyenv::PythonEnv;
 
 const BRIDGE_SOURCE: &str = include_str!("../python/libero_bridge.py");
+pub const EXPERT_SOURCE: &str = include_str!("../python/libero_expert.py");
 
 /// Makes the venv importable in the embedded interpreter and loads the bridge module.
 /// `site.addsitedir` (not PYTHONHOME) so .pth files are processed and the stdlib stays the
@@ -26,6 +27,11 @@ pub fn load_bridge<'py>(py: Python<'py>, env: &PythonEnv) -> Result<Bound<'py, P
     // Anything that re-launches sys.executable (multiprocessing, subprocess) must get the venv.
     sys.setattr("executable", env.python().to_string_lossy().as_ref())?;
     sys.setattr("argv", PyList::new(py, ["geopredict-eval-worker"])?)?;
+    // The bridge imports the expert by name; register it in sys.modules first.
+    let expert = PyModule::from_code(py, &CString::new(EXPERT_SOURCE)?, c"libero_expert.py", c"libero_expert")
+        .map_err(|e| py_error(py, e))
+        .context("loading envs/python/libero_expert.py")?;
+    sys.getattr("modules")?.set_item("libero_expert", expert)?;
     let code = CString::new(BRIDGE_SOURCE)?;
     let module = PyModule::from_code(py, &code, c"libero_bridge.py", c"libero_bridge")
         .map_err(|e| py_error(py, e))
@@ -86,6 +92,47 @@ impl<'py> LiberoEnv<'py> {
         Ok(done.extract()?)
     }
 
+    /// Builds this episode's scripted expert from the current state (call after the wait steps).
+    pub fn start_expert(&self, spec: &ExpertSpec) -> Result<()> {
+        let py = self.env.py();
+        if let Some(reason) = self.env.call_method0("expert_plan_error").map_err(|e| py_error(py, e))?.extract::<Option<String>>()? {
+            bail!("the scripted expert has no plan for {} task {}: {reason}", self.spec.benchmark, self.spec.task_index);
+        }
+        self.env
+            .call_method1("start_expert", (spec.seed, spec.noise_std, spec.randomize))
+            .map_err(|e| py_error(py, e))?;
+        Ok(())
+    }
+
+    /// One env step chosen by the expert; returns `done` and what the expert did.
+    pub fn expert_step(&self) -> Result<(bool, ExpertStep)> {
+        let py = self.env.py();
+        let r = self.env.call_method0("expert_step").map_err(|e| py_error(py, e))?;
+        let (done, label, executed, phase): (bool, Bound<'_, PyAny>, Bound<'_, PyAny>, String) = r.extract()?;
+        Ok((done, ExpertStep { label: vec_n(&label)?, executed: vec_n(&executed)?, phase }))
+    }
+
+    /// One demo of a LIBERO HDF5 file: its name, recorded states and actions.
+    pub fn load_demo(&self, file: &std::path::Path, demo_index: usize) -> Result<(String, Vec<Vec<f64>>, Vec<[f64; 7]>)> {
+        let py = self.env.py();
+        let r = self
+            .env
+            .call_method1("load_demo", (file.to_string_lossy().as_ref(), demo_index))
+            .map_err(|e| py_error(py, e))?;
+        let (name, states, actions): (String, PyReadonlyArray2<f64>, PyReadonlyArray2<f64>) = r.extract()?;
+        let states = states.as_array().rows().into_iter().map(|r| r.to_vec()).collect();
+        let actions = actions.as_array().rows().into_iter().map(|r| std::array::from_fn(|i| r[i])).collect();
+        Ok((name, states, actions))
+    }
+
+    /// Sets a recorded flattened MuJoCo state (LIBERO's `set_init_state`).
+    pub fn set_state(&self, state: &[f64]) -> Result<()> {
+        let py = self.env.py();
+        let a = numpy::PyArray1::from_slice(py, state);
+        self.env.call_method1("set_state", (a,)).map_err(|e| py_error(py, e))?;
+        Ok(())
+    }
+
     pub fn check_success(&self) -> Result<bool> {
         Ok(self.env.call_method0("check_success").map_err(|e| py_error(self.env.py(), e))?.extract()?)
     }
@@ -121,8 +168,19 @@ impl<'py> LiberoEnv<'py> {
             gripper_qpos: vec_n(&d.get_item("gripper_qpos")?)?,
             joint_pos: vec_n(&d.get_item("joint_pos")?)?,
             keypoints,
+            sim_state: d.get_item("sim_state")?.extract::<PyReadonlyArray1<f64>>()?.as_slice()?.to_vec(),
         })
     }
+}
+
+/// The task index and demo names of a LIBERO demonstration file (no env is built).
+pub fn identify_demo_file(bridge: &Bound<'_, PyModule>, benchmark: &str, file: &std::path::Path) -> Result<(usize, Vec<String>)> {
+    let py = bridge.py();
+    let r = bridge
+        .getattr("identify_demo_file")?
+        .call1((benchmark, file.to_string_lossy().as_ref()))
+        .map_err(|e| py_error(py, e))?;
+    Ok(r.extract()?)
 }
 
 fn vec_n<const N: usize>(obj: &Bound<'_, PyAny>) -> Result<[f64; N]> {

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 2;
+pub const WORKER_PROTOCOL_VERSION: u32 = 3;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -39,21 +39,57 @@ pub struct ResetRequest {
     /// Steps run with `wait_action` before the policy acts (objects settle); `done` is ignored.
     pub wait_steps: u32,
     pub wait_action: Vec<f64>,
+    /// Build the privileged scripted expert for this episode (after the wait steps), so that
+    /// [`StepActions::Expert`] can drive it.
+    pub expert: Option<ExpertSpec>,
+}
+
+/// Settings of the worker-side scripted expert (`envs/python/libero_expert.py`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExpertSpec {
+    /// Seeds the executed-action noise and the randomised waypoints of this episode.
+    pub seed: u64,
+    /// Std of Gaussian noise added to the executed arm commands (DART); the label stays clean.
+    pub noise_std: f64,
+    /// Draw approach/carry/release heights and a small grasp offset per episode.
+    pub randomize: bool,
+}
+
+/// Who chooses the actions of a step request.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum StepActions {
+    /// Execute these, in order.
+    Given(Vec<Vec<f64>>),
+    /// The episode's expert chooses each of the next `steps` actions from the state it sees.
+    Expert { steps: u32 },
 }
 
 /// Execute actions in order, stopping early at the first `done`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepRequest {
-    pub actions: Vec<Vec<f64>>,
+    pub actions: StepActions,
     /// Also observe after every step but the last (for recordings); costs a render read-out
     /// and a transfer per step.
     pub observe_each_step: bool,
+}
+
+/// Replay one demonstration of a LIBERO HDF5 file (`data/demo_N/states`, `actions`) in the
+/// env: set each recorded state and observe it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReplayRequest {
+    pub env: EnvSpec,
+    pub file: PathBuf,
+    /// Index into the file's demos sorted by number (`demo_0`, `demo_1`, ...).
+    pub demo_index: usize,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ToWorker {
     Reset(ResetRequest),
     Step(StepRequest),
+    /// Which task of `benchmark` a LIBERO demonstration file belongs to.
+    IdentifyDemos { benchmark: String, file: PathBuf },
+    Replay(ReplayRequest),
     Shutdown,
 }
 
@@ -93,6 +129,26 @@ pub struct Stepped {
     pub obs: Observation,
     /// With `observe_each_step`: the observations after each earlier step, in order.
     pub intermediate: Vec<Observation>,
+    /// With [`StepActions::Expert`]: what the expert did at each step run, in order.
+    pub expert: Vec<ExpertStep>,
+}
+
+/// One expert step: the clean action (the training label), the one executed (label plus
+/// noise, equal without noise), and the plan phase it came from (for recordings).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExpertStep {
+    pub label: [f64; 7],
+    pub executed: [f64; 7],
+    pub phase: String,
+}
+
+/// Answer to [`ReplayRequest`]: observation t is the recorded state t; action t was taken in it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Replayed {
+    pub task: TaskInfo,
+    pub demo: String,
+    pub observations: Vec<Observation>,
+    pub actions: Vec<[f64; 7]>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -100,6 +156,9 @@ pub enum FromWorker {
     Hello(Hello),
     EpisodeStarted(EpisodeStarted),
     Stepped(Stepped),
+    /// Answer to `IdentifyDemos`: the task, and the file's demos in order.
+    DemoFile { task_index: usize, demos: Vec<String> },
+    Replayed(Replayed),
     /// The request failed inside the simulator (a Python exception): an infrastructure failure.
     Failed { message: String },
 }
@@ -134,6 +193,8 @@ pub struct Observation {
     pub joint_pos: [f64; 7],
     /// World positions of the K = 8 track keypoints: joint anchors 1..7, then the end effector.
     pub keypoints: [[f64; 3]; 8],
+    /// MuJoCo's flattened state (time, qpos, qvel), as LIBERO's init states and demos store it.
+    pub sim_state: Vec<f64>,
 }
 
 impl Observation {
@@ -181,12 +242,14 @@ mod tests {
             gripper_qpos: [0.04, -0.04],
             joint_pos: [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
             keypoints: [[0.5; 3]; 8],
+            sim_state: vec![0.0, 0.25, -1.5],
         }
     }
 
     #[test]
     fn observation_round_trips_through_messagepack() {
-        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs(), intermediate: vec![sample_obs()] });
+        let expert = vec![ExpertStep { label: [0.5; 7], executed: [0.25; 7], phase: "lift".into() }];
+        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs(), intermediate: vec![sample_obs()], expert });
         let bytes = rmp_serde::to_vec_named(&msg).unwrap();
         let back: FromWorker = rmp_serde::from_slice(&bytes).unwrap();
         assert_eq!(back, msg);

@@ -13,9 +13,10 @@ use anyhow::{bail, Context, Result};
 use pyo3::prelude::*;
 
 use crate::framing::{read_frame, write_frame};
-use crate::libero::{load_bridge, LiberoEnv};
+use crate::libero::{identify_demo_file, load_bridge, LiberoEnv};
 use crate::messages::{
-    EpisodeStarted, FromWorker, Hello, ResetRequest, StepRequest, Stepped, ToWorker, WORKER_PROTOCOL_VERSION,
+    EnvSpec, EpisodeStarted, FromWorker, Hello, ReplayRequest, Replayed, ResetRequest, StepActions, StepRequest, Stepped, ToWorker,
+    WORKER_PROTOCOL_VERSION,
 };
 use crate::pyenv::PythonEnv;
 
@@ -45,6 +46,9 @@ pub fn run(python: &PythonEnv) -> Result<()> {
                 ToWorker::Shutdown => return Ok(()),
                 ToWorker::Reset(req) => reset(&bridge, &mut env, &req).map(FromWorker::EpisodeStarted),
                 ToWorker::Step(req) => step(&env, &req).map(FromWorker::Stepped),
+                ToWorker::IdentifyDemos { benchmark, file } => identify_demo_file(&bridge, &benchmark, &file)
+                    .map(|(task_index, demos)| FromWorker::DemoFile { task_index, demos }),
+                ToWorker::Replay(req) => replay(&bridge, &mut env, &req).map(FromWorker::Replayed),
             };
             let reply = reply.unwrap_or_else(|e| {
                 // The env may be half-broken after an exception: rebuild it on the next reset.
@@ -58,27 +62,51 @@ pub fn run(python: &PythonEnv) -> Result<()> {
     })
 }
 
+/// The env for `spec`, built unless the worker already has it; with the build time.
+fn env_for<'a, 'py>(
+    bridge: &Bound<'py, pyo3::types::PyModule>,
+    env: &'a mut Option<LiberoEnv<'py>>,
+    spec: &EnvSpec,
+) -> Result<(&'a LiberoEnv<'py>, Option<f64>)> {
+    let mut built = None;
+    if env.as_ref().map(|e| &e.spec) != Some(spec) {
+        if let Some(old) = env.take() {
+            old.close();
+        }
+        let t = Instant::now();
+        *env = Some(LiberoEnv::new(bridge, spec)?);
+        built = Some(t.elapsed().as_secs_f64());
+    }
+    Ok((env.as_ref().expect("env was just built"), built))
+}
+
 fn reset<'py>(
     bridge: &Bound<'py, pyo3::types::PyModule>,
     env: &mut Option<LiberoEnv<'py>>,
     req: &ResetRequest,
 ) -> Result<EpisodeStarted> {
-    let mut env_build_s = None;
-    if env.as_ref().map(|e| &e.spec) != Some(&req.env) {
-        if let Some(old) = env.take() {
-            old.close();
-        }
-        let t = Instant::now();
-        *env = Some(LiberoEnv::new(bridge, &req.env)?);
-        env_build_s = Some(t.elapsed().as_secs_f64());
-    }
-    let e = env.as_ref().expect("env was just built");
+    let (e, env_build_s) = env_for(bridge, env, &req.env)?;
     e.reset(req.init_state_index, req.seed, req.reset_sim_data)?;
     for _ in 0..req.wait_steps {
         // openpi ignores `done` while objects settle; so do we.
         e.step(&req.wait_action)?;
     }
+    // The expert reads object poses after they settled, as a human demonstrator would.
+    if let Some(spec) = &req.expert {
+        e.start_expert(spec)?;
+    }
     Ok(EpisodeStarted { task: e.task.clone(), env_build_s, obs: e.observe()? })
+}
+
+fn replay<'py>(bridge: &Bound<'py, pyo3::types::PyModule>, env: &mut Option<LiberoEnv<'py>>, req: &ReplayRequest) -> Result<Replayed> {
+    let (e, _) = env_for(bridge, env, &req.env)?;
+    let (demo, states, actions) = e.load_demo(&req.file, req.demo_index)?;
+    let mut observations = Vec::with_capacity(states.len());
+    for state in &states {
+        e.set_state(state)?;
+        observations.push(e.observe()?);
+    }
+    Ok(Replayed { task: e.task.clone(), demo, observations, actions })
 }
 
 fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
@@ -86,17 +114,29 @@ fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
     let mut steps_run = 0;
     let mut done = false;
     let mut intermediate = Vec::new();
-    for (i, action) in req.actions.iter().enumerate() {
-        done = e.step(action)?;
+    let mut expert = Vec::new();
+    let n = match &req.actions {
+        StepActions::Given(actions) => actions.len(),
+        StepActions::Expert { steps } => *steps as usize,
+    };
+    for i in 0..n {
+        done = match &req.actions {
+            StepActions::Given(actions) => e.step(&actions[i])?,
+            StepActions::Expert { .. } => {
+                let (done, step) = e.expert_step()?;
+                expert.push(step);
+                done
+            }
+        };
         steps_run += 1;
         if done {
             break;
         }
-        if req.observe_each_step && i + 1 < req.actions.len() {
+        if req.observe_each_step && i + 1 < n {
             intermediate.push(e.observe()?);
         }
     }
-    Ok(Stepped { steps_run, done, obs: e.observe()?, intermediate })
+    Ok(Stepped { steps_run, done, obs: e.observe()?, intermediate, expert })
 }
 
 /// Duplicates fd 1 for the protocol and points fd 1 at stderr.

@@ -7,6 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use geopredict_envs::pyenv::Stack;
 
+use crate::orchestrator::ExpertSettings;
 use crate::protocol::{resolve_suites, Protocol, Suite};
 use crate::recording::KeepRecordings;
 
@@ -24,6 +25,14 @@ pub struct Cli {
 pub enum Command {
     /// Rebuild summary.csv/json/md of a run folder from its episodes.jsonl (no simulator).
     Summarize { dir: PathBuf },
+    /// Record a demonstration dataset: run a policy (by default the scripted expert) through
+    /// the protocol and keep every successful episode's frames, depth, keypoints and actions
+    /// (format: docs/dataset.md). Rerunning the same command resumes.
+    Record(RecordArgs),
+    /// Import LIBERO's own HDF5 demonstrations (`*_demo.hdf5`) into the dataset format:
+    /// each demo's recorded states are replayed in the env to render both cameras with depth
+    /// and read the keypoints; the recorded actions are kept.
+    ImportLibero(crate::import::ImportArgs),
     /// Install the pinned Python environment now (otherwise it happens on first use).
     Setup {
         #[arg(long, default_value = "reference")]
@@ -64,7 +73,7 @@ pub enum PolicyCommand {
     },
 }
 
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct RunArgs {
     /// Suite: libero-spatial, libero-object, libero-goal, libero-long, or libero (all four).
     #[arg(long)]
@@ -78,11 +87,25 @@ pub struct RunArgs {
     /// Env worker processes (each ~2 GB RAM and ~1.3 cores while rendering).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
-    /// Policy: `zero` (holds still, gripper open), `zero-predicting` (zero plus stand-in track
-    /// and depth predictions, to check recordings' prediction views), `pi0` or `geopredict`
-    /// (both need --checkpoint; a GeoPredict checkpoint has a `geopredict` config section).
-    #[arg(long, default_value = "zero")]
-    pub policy: String,
+    /// Policy: `zero` (holds still, gripper open; the default), `zero-predicting` (zero plus
+    /// stand-in track and depth predictions, to check recordings' prediction views), `expert`
+    /// (the privileged scripted expert in each worker; tasks in tasks/expert.toml; the default
+    /// of `record`), `pi0` or `geopredict` (both need --checkpoint; a GeoPredict checkpoint has
+    /// a `geopredict` config section).
+    #[arg(long)]
+    pub policy: Option<String>,
+    /// `--policy expert`: std of Gaussian noise added to the executed arm commands (DART);
+    /// the clean expert action is recorded as the label.
+    #[arg(long, default_value_t = 0.0)]
+    pub expert_noise: f64,
+    /// `--policy expert`: draw the approach, carry and release heights and a small grasp
+    /// offset per episode (seeded by the episode), for varied demonstrations.
+    #[arg(long)]
+    pub expert_randomize: bool,
+    /// Build the envs without cameras: nothing is rendered (physics only, ~5x faster). For
+    /// policies that read no images (`expert`, `zero`); changes the protocol hash.
+    #[arg(long)]
+    pub no_render: bool,
     /// Checkpoint directory for `--policy pi0|geopredict` (config.json, *.safetensors,
     /// norm_stats.json).
     #[arg(long)]
@@ -132,6 +155,38 @@ pub struct RunArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct RecordArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Episodes per task: init states 0..N-1 (an alias of --trials).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Square render size of the recorded cameras (LIBERO's own demonstrations: 128).
+    #[arg(long, default_value_t = 128)]
+    pub image_size: usize,
+}
+
+impl RecordArgs {
+    pub fn lower(&self) -> Result<RunSpec> {
+        if self.run.out.is_none() {
+            bail!("record needs --out DATA (the dataset folder; an existing one is resumed)");
+        }
+        if self.run.no_render {
+            bail!("record keeps camera frames and depth: drop --no-render");
+        }
+        if self.image_size < 16 {
+            bail!("--image-size must be at least 16 pixels");
+        }
+        let mut args = RunArgs { trials: self.episodes.or(self.run.trials), ..self.run.clone() };
+        args.policy = Some(args.policy.unwrap_or_else(|| "expert".into()));
+        let mut spec = args.lower()?;
+        spec.protocol.render_size = self.image_size;
+        spec.record = true;
+        Ok(spec)
+    }
+}
+
+#[derive(Debug, Args)]
 pub struct BenchArgs {
     #[arg(long, default_value = "libero-object")]
     pub suite: String,
@@ -173,9 +228,13 @@ pub struct RunSpec {
     pub video: KeepRecordings,
     pub predicted_depth: bool,
     pub out: PathBuf,
+    /// With `--policy expert`.
+    pub expert: Option<ExpertSettings>,
+    /// `geopredict-eval record`: keep a dataset of the successful episodes in `out`.
+    pub record: bool,
 }
 
-pub const POLICIES: [&str; 4] = ["zero", "zero-predicting", "pi0", "geopredict"];
+pub const POLICIES: [&str; 5] = ["zero", "zero-predicting", "expert", "pi0", "geopredict"];
 
 impl RunArgs {
     pub fn lower(&self) -> Result<RunSpec> {
@@ -210,13 +269,33 @@ impl RunArgs {
         if self.workers == 0 {
             bail!("--workers must be at least 1");
         }
-        if !POLICIES.contains(&self.policy.as_str()) {
-            bail!("unknown policy {:?}; valid: {}", self.policy, POLICIES.join(", "));
+        let policy = self.policy.clone().unwrap_or_else(|| "zero".into());
+        if !POLICIES.contains(&policy.as_str()) {
+            bail!("unknown policy {policy:?}; valid: {}", POLICIES.join(", "));
         }
-        if (self.policy == "pi0" || self.policy == "geopredict") && self.checkpoint.is_none() {
-            bail!("--policy {} needs --checkpoint DIR (config.json + safetensors)", self.policy);
+        if (policy == "pi0" || policy == "geopredict") && self.checkpoint.is_none() {
+            bail!("--policy {policy} needs --checkpoint DIR (config.json + safetensors)");
         }
-        if self.predicted_depth && self.policy != "geopredict" {
+        let expert = (policy == "expert").then_some(ExpertSettings { noise_std: self.expert_noise, randomize: self.expert_randomize });
+        if expert.is_none() && (self.expert_noise != 0.0 || self.expert_randomize) {
+            bail!("--expert-noise and --expert-randomize need --policy expert");
+        }
+        if !(0.0..=1.0).contains(&self.expert_noise) {
+            bail!("--expert-noise must be between 0 and 1 (a std in action units)");
+        }
+        if expert.is_some() {
+            crate::expert::check_covered(&suites, tasks.as_deref())?;
+        }
+        if self.no_render {
+            if !matches!(policy.as_str(), "expert" | "zero") {
+                bail!("--no-render gives the policy no images: use it with --policy expert or zero");
+            }
+            if self.video != KeepRecordings::Off {
+                bail!("--no-render has no frames for --video; drop one of them");
+            }
+            protocol.cameras.clear();
+        }
+        if self.predicted_depth && policy != "geopredict" {
             bail!("--predicted-depth needs --policy geopredict (only GeoPredict predicts depth)");
         }
         if self.predicted_depth && self.rerun == KeepRecordings::Off && self.rerun_connect.is_none() {
@@ -226,7 +305,7 @@ impl RunArgs {
             let stamp = crate::stamp::utc_iso(crate::stamp::unix_now()).replace(':', "");
             geopredict_envs::pyenv::project_root()
                 .join("results")
-                .join(format!("{suite_arg}_{}_{}_{stamp}", self.policy, protocol.name))
+                .join(format!("{suite_arg}_{policy}_{}_{stamp}", protocol.name))
         });
         Ok(RunSpec {
             suite_arg,
@@ -234,7 +313,7 @@ impl RunArgs {
             tasks,
             trials,
             workers: self.workers,
-            policy: self.policy.clone(),
+            policy,
             checkpoint: self.checkpoint.clone(),
             tokenizer: self.tokenizer.clone(),
             protocol,
@@ -245,6 +324,8 @@ impl RunArgs {
             video: self.video,
             predicted_depth: self.predicted_depth,
             out,
+            expert,
+            record: false,
         })
     }
 }
@@ -338,7 +419,7 @@ mod tests {
     fn unknown_suite_protocol_policy_are_refused() {
         assert!(args(&["--suite", "libero-100"]).unwrap_err().to_string().contains("valid: libero-spatial"));
         assert!(args(&["--suite", "libero-goal", "--protocol", "x"]).unwrap_err().to_string().contains("valid: openpi"));
-        assert!(args(&["--suite", "libero-goal", "--policy", "random"]).unwrap_err().to_string().contains("valid: zero, zero-predicting, pi0, geopredict"));
+        assert!(args(&["--suite", "libero-goal", "--policy", "random"]).unwrap_err().to_string().contains("valid: zero, zero-predicting, expert, pi0, geopredict"));
         assert!(args(&["--suite", "libero-goal", "--policy", "pi0"]).unwrap_err().to_string().contains("--checkpoint"));
     }
 

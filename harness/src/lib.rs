@@ -1,12 +1,16 @@
 //! geopredict-eval's orchestrator: CLI lowering ([`cli`]), protocols as data ([`protocol`]),
 //! the observation → policy-input transform ([`transform`]), env worker processes
 //! ([`workers`]), the episode loop ([`orchestrator`]), records and run folders
-//! ([`records`]), success tables ([`summary`]), Rerun recordings ([`recording`]) and the speed
-//! benchmark ([`bench`]).
+//! ([`records`]), success tables ([`summary`]), Rerun recordings ([`recording`]), the speed
+//! benchmark ([`bench`]), the scripted expert's coverage ([`expert`]) and demonstration
+//! datasets ([`dataset`], recorded by `record`, imported from LIBERO's HDF5 by [`import`]).
 //! [`run::evaluate`] joins them for one evaluation.
 
 pub mod bench;
 pub mod cli;
+pub mod dataset;
+pub mod expert;
+pub mod import;
 pub mod orchestrator;
 pub mod protocol;
 pub mod recording;

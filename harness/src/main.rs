@@ -24,7 +24,19 @@ fn main() -> ExitCode {
 
 fn dispatch(cli: Cli) -> Result<ExitCode> {
     match cli.command {
-        None => evaluate(cli),
+        None => {
+            let spec = cli.run.lower()?;
+            evaluate(&spec)
+        }
+        Some(Command::ImportLibero(args)) => {
+            let d = geopredict_harness::import::run(&args)?;
+            println!("dataset: {} episodes, {} steps, {:.1} MB in {}", d.episodes.len(), d.total_steps, d.total_bytes as f64 / 1e6, args.out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Record(args)) => {
+            let spec = args.lower()?;
+            evaluate(&spec)
+        }
         Some(Command::Summarize { dir }) => {
             let s = run::write_summary(&dir)?;
             print!("{}", s.markdown());
@@ -65,13 +77,22 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
     }
 }
 
-fn evaluate(cli: Cli) -> Result<ExitCode> {
-    let spec = cli.run.lower()?;
+fn evaluate(spec: &geopredict_harness::cli::RunSpec) -> Result<ExitCode> {
     let interrupted = Arc::new(AtomicBool::new(false));
     let flag = interrupted.clone();
     ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))?;
-    let eval = run::evaluate(&spec, interrupted, true)?;
+    let eval = run::evaluate(spec, interrupted, true)?;
     print!("{}", eval.summary.markdown());
+    if let Some(d) = &eval.dataset {
+        println!(
+            "\ndataset: {} episodes, {} steps, {:.1} MB ({:.0} kB per step) in {}",
+            d.episodes.len(),
+            d.total_steps,
+            d.total_bytes as f64 / 1e6,
+            d.total_bytes as f64 / 1e3 / d.total_steps.max(1) as f64,
+            spec.out.display()
+        );
+    }
     println!("\nresults: {}", spec.out.display());
     if eval.interrupted {
         eprintln!("interrupted: finished episodes are in {}; rerun the same command with --out to resume", spec.out.display());

@@ -11,11 +11,14 @@ use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
-use geopredict_envs::messages::{EnvSpec, FromWorker, Observation, ResetRequest, StepRequest, TaskInfo, ToWorker, WORKER_PROTOCOL_VERSION};
+use geopredict_envs::messages::{
+    EnvSpec, ExpertSpec, FromWorker, Observation, ResetRequest, StepActions, StepRequest, TaskInfo, ToWorker, WORKER_PROTOCOL_VERSION,
+};
 use geopredict_envs::pyenv::PythonEnv;
 use geopredict_policy::Policy;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::dataset::DatasetWriter;
 use crate::protocol::{Protocol, Suite};
 use crate::recording::{episode_file_stem, Recorder, RecorderMsg};
 use crate::records::{EpisodeRecord, FailureKind, RunDir};
@@ -125,10 +128,25 @@ pub struct RunOutcome {
     pub packages: std::collections::BTreeMap<String, String>,
 }
 
+/// Who chooses the actions.
+pub enum Actor<'a> {
+    /// A policy fed through the protocol's observation transform, batched across workers.
+    Policy(&'a mut dyn Policy),
+    /// The privileged scripted expert that runs inside each worker (`envs/python/libero_expert.py`).
+    Expert(ExpertSettings),
+}
+
+/// The expert's settings for a run; each episode's expert is seeded from its plan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExpertSettings {
+    pub noise_std: f64,
+    pub randomize: bool,
+}
+
 pub struct Orchestrator<'a> {
     pub protocol: &'a Protocol,
     pub protocol_hash: String,
-    pub policy: &'a mut dyn Policy,
+    pub actor: Actor<'a>,
     /// The policy as records name it (see [`crate::run::policy_id`]).
     pub policy_id: String,
     pub python: &'a PythonEnv,
@@ -137,6 +155,8 @@ pub struct Orchestrator<'a> {
     pub show_progress: bool,
     /// Per-episode recordings, when asked for.
     pub recorder: Option<&'a Recorder>,
+    /// `geopredict-eval record`: every step of every episode, successful ones kept.
+    pub dataset: Option<&'a mut DatasetWriter>,
     pub next_rec_id: std::cell::Cell<u64>,
 }
 
@@ -209,19 +229,30 @@ impl Orchestrator<'_> {
                                         stem: episode_file_stem(&ep.plan.suite, ep.plan.env.task_index, ep.plan.init_state_index),
                                         description: describe_episode(&ep.plan, &s.task),
                                     });
-                                    r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(s.obs.clone()), executed: None });
+                                    r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(s.obs.clone()), executed: None, phase: None });
+                                }
+                                if let Some(d) = self.dataset.as_deref_mut() {
+                                    d.start(ep.rec_id, &ep.plan, &s.task, &s.obs);
                                 }
                                 ep.task = Some(s.task);
                                 Slot::NeedsActions(ep, Box::new(s.obs))
                             }
                             (Slot::Busy(mut ep), FromWorker::Stepped(s)) => {
-                                if let Some(r) = self.recorder {
-                                    // The observations after steps 1..n-1 of the request, then after step n.
-                                    for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
+                                if !s.expert.is_empty() {
+                                    ep.sent = s.expert.iter().map(|e| e.executed.map(|v| v as f32).to_vec()).collect();
+                                }
+                                // The observations after steps 1..n-1 of the request, then after step n.
+                                for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
+                                    let executed = ep.sent.get(i).cloned();
+                                    if let Some(d) = self.dataset.as_deref_mut() {
+                                        let action = seven(executed.as_deref().unwrap_or_default());
+                                        let label = s.expert.get(i).map(|e| e.label.map(|v| v as f32)).unwrap_or(action);
+                                        d.step(ep.rec_id, action, label, obs);
+                                    }
+                                    if let Some(r) = self.recorder {
                                         let sim_step = (ep.steps + i + 1) as i64;
-                                        let executed = ep.sent.get(i).cloned();
-                                        let obs = obs.clone();
-                                        r.send(RecorderMsg::Step { id: ep.rec_id, sim_step, obs: Box::new(obs), executed });
+                                        let phase = s.expert.get(i).map(|e| e.phase.clone());
+                                        r.send(RecorderMsg::Step { id: ep.rec_id, sim_step, obs: Box::new(obs.clone()), executed, phase });
                                     }
                                 }
                                 ep.steps += s.steps_run as usize;
@@ -271,6 +302,10 @@ impl Orchestrator<'_> {
             reset_sim_data: self.protocol.reset_sim_data,
             wait_steps: self.protocol.wait_steps,
             wait_action: self.protocol.wait_action.clone(),
+            expert: match &self.actor {
+                Actor::Expert(e) => Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize }),
+                Actor::Policy(_) => None,
+            },
         };
         pool.send(id, &ToWorker::Reset(req))?;
         let rec_id = self.next_rec_id.get();
@@ -291,9 +326,30 @@ impl Orchestrator<'_> {
         })
     }
 
-    /// One batched policy call for every worker waiting for actions.
+    /// One batched policy call for every worker waiting for actions (or, with the expert,
+    /// a request to let each one's expert act).
     fn serve_policy(&mut self, pool: &mut WorkerPool, slots: &mut [Slot]) -> Result<()> {
         let waiting: Vec<usize> = (0..slots.len()).filter(|&i| matches!(slots[i], Slot::NeedsActions(..))).collect();
+        let observe_each_step = self.recorder.is_some() || self.dataset.is_some();
+        let policy = match &mut self.actor {
+            Actor::Policy(p) => &mut **p,
+            Actor::Expert(_) => {
+                for i in waiting {
+                    let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut slots[i], Slot::Idle) else { unreachable!() };
+                    let steps = self.protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
+                    pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }))?;
+                    if let Some(r) = self.recorder {
+                        let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
+                        let input = policy_observation(self.protocol, &obs, prompt, 0, &[]);
+                        let (id, replan, sim_step) = (ep.rec_id, ep.replans as i64, ep.steps as i64);
+                        r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
+                    }
+                    ep.replans += 1;
+                    slots[i] = Slot::Busy(ep);
+                }
+                return Ok(());
+            }
+        };
         let batch: Vec<_> = waiting
             .iter()
             .map(|&i| {
@@ -302,7 +358,7 @@ impl Orchestrator<'_> {
                 policy_observation(self.protocol, obs, prompt, noise_seed(&ep.plan, ep.replans), &ep.keypoint_history)
             })
             .collect();
-        let outputs = self.policy.infer(&batch).context("policy inference failed")?;
+        let outputs = policy.infer(&batch).context("policy inference failed")?;
         if outputs.len() != batch.len() {
             bail!("policy returned {} outputs for {} observations", outputs.len(), batch.len());
         }
@@ -310,12 +366,12 @@ impl Orchestrator<'_> {
             let Slot::NeedsActions(mut ep, _) = std::mem::replace(&mut slots[i], Slot::Idle) else { unreachable!() };
             let n = self.protocol.replan_steps.min(ep.plan.max_steps - ep.steps).min(output.actions.len());
             if n == 0 || output.actions.iter().take(n).any(|a| a.len() != 7) {
-                bail!("policy {} returned a chunk that is not [horizon >= 1][7]", self.policy.name());
+                bail!("policy {} returned a chunk that is not [horizon >= 1][7]", policy.name());
             }
             let actions = output.actions[..n].iter().map(|a| a.iter().map(|&x| x as f64).collect()).collect();
-            pool.send(i, &ToWorker::Step(StepRequest { actions, observe_each_step: self.recorder.is_some() }))?;
+            pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Given(actions), observe_each_step }))?;
+            ep.sent = output.actions[..n].to_vec();
             if let Some(r) = self.recorder {
-                ep.sent = output.actions[..n].to_vec();
                 r.send(RecorderMsg::Replan {
                     id: ep.rec_id,
                     replan: ep.replans as i64,
@@ -366,7 +422,7 @@ impl Orchestrator<'_> {
     }
 
     fn infra_failure(
-        &self,
+        &mut self,
         run_dir: &mut RunDir,
         bar: &ProgressBar,
         out: &mut RunOutcome,
@@ -391,6 +447,9 @@ impl Orchestrator<'_> {
             if let Some(r) = self.recorder {
                 r.send(RecorderMsg::Discard { id: ep.rec_id });
             }
+            if let Some(d) = self.dataset.as_deref_mut() {
+                d.discard(ep.rec_id);
+            }
             // The retry starts the episode from scratch, so the record is as if it ran once.
             queue.push_front((ep.plan, ep.infra_retries + 1));
             return Ok(());
@@ -399,7 +458,15 @@ impl Orchestrator<'_> {
         self.finish(run_dir, bar, out, rec, ep.rec_id)
     }
 
-    fn finish(&self, run_dir: &mut RunDir, bar: &ProgressBar, out: &mut RunOutcome, rec: EpisodeRecord, rec_id: u64) -> Result<()> {
+    fn finish(&mut self, run_dir: &mut RunDir, bar: &ProgressBar, out: &mut RunOutcome, rec: EpisodeRecord, rec_id: u64) -> Result<()> {
+        // The episode's data is on disk before its record: a resume never skips a missing file.
+        if let Some(d) = self.dataset.as_deref_mut() {
+            if rec.success {
+                d.keep(rec_id)?;
+            } else {
+                d.discard(rec_id);
+            }
+        }
         if let Some(r) = self.recorder {
             let outcome = match (&rec.failure_kind, &rec.error) {
                 (None, _) => format!("success after {} steps", rec.steps),
@@ -428,6 +495,15 @@ impl Orchestrator<'_> {
     }
 }
 
+/// A 7-D action from a slice (zeros where it is shorter).
+fn seven(a: &[f32]) -> [f32; 7] {
+    let mut out = [0.0; 7];
+    for (o, v) in out.iter_mut().zip(a) {
+        *o = *v;
+    }
+    out
+}
+
 /// Next episode for a worker: the first one on the task its env is built for, else the first.
 fn take_next(queue: &mut VecDeque<(EpisodePlan, u32)>, env: Option<&EnvSpec>) -> Option<(EpisodePlan, u32)> {
     let pos = env.and_then(|e| queue.iter().position(|(p, _)| &p.env == e)).unwrap_or(0);
@@ -447,6 +523,8 @@ fn message_name(msg: &FromWorker) -> &'static str {
         FromWorker::Hello(_) => "Hello",
         FromWorker::EpisodeStarted(_) => "EpisodeStarted",
         FromWorker::Stepped(_) => "Stepped",
+        FromWorker::DemoFile { .. } => "DemoFile",
+        FromWorker::Replayed(_) => "Replayed",
         FromWorker::Failed { .. } => "Failed",
     }
 }

@@ -18,6 +18,7 @@
 //! | `world/cameras/{cam}/image/predicted_depth` | `DepthImage`: the policy's predicted depth, beside the real one |
 //! | `predictions/depth_error/{cam}` | `Image` (f32 metres): per-pixel absolute error of the predicted depth |
 //! | `actions/executed` | `Scalars` (7 series): the action executed at each step |
+//! | `expert/phase` | `TextLog`: the scripted expert's plan phase at each step (`--policy expert`) |
 //! | `episode/task` | `TextDocument`: suite, task, init state, instruction |
 //! | `episode/outcome`, `episode/success` | `TextDocument`, `Scalars`: how it ended |
 
@@ -87,7 +88,8 @@ pub enum RecorderMsg {
     /// `stem`: see [`episode_file_stem`].
     Start { id: u64, stem: String, description: String },
     /// The observation after `sim_step` policy steps, and the action that led to it.
-    Step { id: u64, sim_step: i64, obs: Box<Observation>, executed: Option<Vec<f32>> },
+    /// `phase`: the scripted expert's plan phase that chose the action (expert runs only).
+    Step { id: u64, sim_step: i64, obs: Box<Observation>, executed: Option<Vec<f32>>, phase: Option<String> },
     Replan { id: u64, replan: i64, sim_step: i64, chunk: Vec<Vec<f32>>, inputs: Vec<PolicyImage>, predictions: Option<Box<Predictions>> },
     Finish { id: u64, outcome: String, success: bool },
     /// Forget an episode that will be rerun (worker failure).
@@ -179,7 +181,7 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                     .then(|| Video::pending(run_dir.join(VIDEOS_DIR).join(format!("{stem}.mp4"))));
                 open.insert(id, Open { rrd, video });
             }
-            RecorderMsg::Step { id, sim_step, obs, executed } => {
+            RecorderMsg::Step { id, sim_step, obs, executed, phase } => {
                 let Some(o) = open.get_mut(&id) else { continue };
                 if let Some(v) = &mut o.video {
                     v.frame(&cfg.python, &obs)?;
@@ -190,6 +192,9 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                     log_observation(o, &obs)?;
                     if let Some(a) = executed {
                         o.rec.log("actions/executed", &rerun::Scalars::new(a.iter().map(|&v| v as f64)))?;
+                    }
+                    if let Some(phase) = phase {
+                        o.rec.log("expert/phase", &rerun::TextLog::new(phase))?;
                     }
                 }
             }
@@ -202,10 +207,13 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                         let image = rerun::Image::from_rgb24(img.rgb.clone(), [img.width as u32, img.height as u32]);
                         o.rec.log(format!("policy/input/{}", img.key), &image)?;
                     }
-                    let (h, w) = (chunk.len() as u64, chunk.first().map_or(0, |a| a.len()) as u64);
-                    let flat: Vec<f32> = chunk.into_iter().flatten().collect();
-                    let data = rerun::datatypes::TensorData::new(vec![h, w], rerun::datatypes::TensorBuffer::F32(flat.into()));
-                    o.rec.log("policy/chunk", &rerun::Tensor::new(data).with_dim_names(["step", "action"]))?;
+                    // The expert chooses each action as it goes: it has no chunk to show.
+                    if !chunk.is_empty() {
+                        let (h, w) = (chunk.len() as u64, chunk.first().map_or(0, |a| a.len()) as u64);
+                        let flat: Vec<f32> = chunk.into_iter().flatten().collect();
+                        let data = rerun::datatypes::TensorData::new(vec![h, w], rerun::datatypes::TensorBuffer::F32(flat.into()));
+                        o.rec.log("policy/chunk", &rerun::Tensor::new(data).with_dim_names(["step", "action"]))?;
+                    }
                     if let Some(p) = predictions {
                         log_predictions(o, &p)?;
                     }

@@ -9,7 +9,8 @@ use geopredict_envs::pyenv;
 use geopredict_policy::{Pi0Policy, Policy, ZeroPolicy};
 
 use crate::cli::RunSpec;
-use crate::orchestrator::{plan_episodes, Orchestrator};
+use crate::dataset::{DatasetInfo, DatasetWriter};
+use crate::orchestrator::{plan_episodes, Actor, Orchestrator};
 use crate::recording::{Recorder, RecordingConfig};
 use crate::records::{read_records, RunDir, RunInfo};
 use crate::summary::{summarize, Summary};
@@ -21,6 +22,8 @@ pub struct Evaluation {
     pub summary: Summary,
     pub interrupted: bool,
     pub new_episodes: usize,
+    /// `record`: the dataset as it stands after this run.
+    pub dataset: Option<DatasetInfo>,
 }
 
 pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
@@ -78,23 +81,47 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> RunInfo {
 
 pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
     let plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.trials, spec.init_states.as_ref())?;
-    let mut policy = make_policy(spec)?;
-    let info = run_info(spec, &policy_id(spec, policy.name()));
+    let mut policy = match spec.expert {
+        Some(_) => None,
+        None => Some(make_policy(spec)?),
+    };
+    let id = match (&policy, &spec.expert) {
+        (Some(p), _) => policy_id(spec, p.name()),
+        (None, Some(e)) => crate::expert::policy_id(e),
+        (None, None) => unreachable!("no policy and no expert"),
+    };
+    let info = run_info(spec, &id);
+    if spec.record {
+        crate::dataset::refuse_non_dataset(&spec.out)?;
+    }
     // Refuse a folder of another protocol before installing or spawning anything.
     let mut run_dir = RunDir::open(&spec.out, &info)?;
+    let mut dataset = if spec.record {
+        let d = DatasetWriter::open(&run_dir.dir, spec.protocol.state)?;
+        d.write_index(spec.protocol.render_size, &spec.protocol.cameras, &info.policy, &info.protocol_hash)?;
+        Some(d)
+    } else {
+        None
+    };
     let python = pyenv::ensure(spec.stack).context("preparing the Python environment")?;
     let recording = RecordingConfig { rerun: spec.rerun, video: spec.video, python: python.python(), connect: spec.rerun_connect.clone() };
     let recorder = if recording.any() { Some(Recorder::spawn(recording, &run_dir.dir)?) } else { None };
+    let actor = match (policy.as_mut(), spec.expert) {
+        (Some(p), _) => Actor::Policy(p.as_mut()),
+        (None, Some(e)) => Actor::Expert(e),
+        (None, None) => unreachable!("no policy and no expert"),
+    };
     let mut orch = Orchestrator {
         protocol: &spec.protocol,
         protocol_hash: info.protocol_hash.clone(),
-        policy: policy.as_mut(),
+        actor,
         policy_id: info.policy.clone(),
         python: &python,
         workers: spec.workers,
         interrupted,
         show_progress,
         recorder: recorder.as_ref(),
+        dataset: dataset.as_mut(),
         next_rec_id: Default::default(),
     };
     let outcome = orch.run(plan, &mut run_dir);
@@ -106,7 +133,11 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         run_dir.set_packages(&outcome.packages)?;
     }
     let summary = write_summary(&run_dir.dir)?;
-    Ok(Evaluation { summary, interrupted: outcome.interrupted, new_episodes: outcome.new_records.len() })
+    let dataset = match &dataset {
+        Some(d) => Some(d.write_index(spec.protocol.render_size, &spec.protocol.cameras, &info.policy, &info.protocol_hash)?),
+        None => None,
+    };
+    Ok(Evaluation { summary, interrupted: outcome.interrupted, new_episodes: outcome.new_records.len(), dataset })
 }
 
 /// Rebuilds the tables of a run folder from its records.

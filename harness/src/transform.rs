@@ -281,6 +281,7 @@ mod tests {
             gripper_qpos: [0.04, -0.04],
             joint_pos: [1.0; 7],
             keypoints: [[0.0; 3]; 8],
+            sim_state: Vec::new(),
         };
         let p = Protocol::load("openpi").unwrap();
         let po = policy_observation(&p, &obs, "do it", 9, &[]);
