@@ -29,6 +29,7 @@ fn first_observation() -> Observation {
         reset_sim_data: protocol.reset_sim_data,
         wait_steps: protocol.wait_steps,
         wait_action: protocol.wait_action.clone(),
+        expert: None,
     };
     let mut sent = false;
     loop {

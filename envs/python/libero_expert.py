@@ -334,7 +334,8 @@ class Expert:
         executed = label.copy()
         if self.noise_std > 0:
             executed[:6] = np.clip(executed[:6] + self.rng.normal(0.0, self.noise_std, 6), -1.0, 1.0)
-        return label, executed
+        # f32, as every policy's actions are: a dataset's f32 actions then replay exactly.
+        return label.astype(np.float32).astype(np.float64), executed.astype(np.float32).astype(np.float64)
 
     def _act(self):
         self.phase_steps += 1

@@ -437,6 +437,36 @@ mod tests {
     }
 
     #[test]
+    fn expert_flags_are_checked_and_no_render_drops_the_cameras() {
+        let spec = args(&["--suite", "libero-object", "--policy", "expert", "--no-render", "--expert-noise", "0.1"]).unwrap();
+        assert_eq!(spec.expert, Some(ExpertSettings { noise_std: 0.1, randomize: false }));
+        assert!(spec.protocol.cameras.is_empty());
+        assert_ne!(spec.protocol.hash(), args(&["--suite", "libero-object", "--policy", "expert"]).unwrap().protocol.hash());
+        let err = |a: &[&str]| args(a).unwrap_err().to_string();
+        assert!(err(&["--suite", "libero-object", "--expert-noise", "0.1"]).contains("need --policy expert"));
+        assert!(err(&["--suite", "libero-object", "--policy", "pi0", "--checkpoint", "x", "--no-render"]).contains("--no-render"));
+        assert!(err(&["--suite", "libero-object", "--policy", "expert", "--no-render", "--video", "all"]).contains("--video"));
+        assert!(err(&["--suite", "libero-long", "--policy", "expert", "--tasks", "2"]).contains("no plan for libero-long task(s) 2"));
+    }
+
+    #[test]
+    fn record_defaults_to_the_expert_and_needs_an_out_folder() {
+        let record = |extra: &[&str]| {
+            let mut v = vec!["geopredict-eval", "record", "--suite", "libero-object", "--tasks", "0"];
+            v.extend_from_slice(extra);
+            match Cli::try_parse_from(v).unwrap().command {
+                Some(Command::Record(r)) => r.lower(),
+                other => panic!("not a record command: {other:?}"),
+            }
+        };
+        let spec = record(&["--episodes", "3", "--out", "d"]).unwrap();
+        assert!(spec.record && spec.expert.is_some());
+        assert_eq!((spec.trials, spec.protocol.render_size), (3, 128));
+        assert!(record(&[]).unwrap_err().to_string().contains("needs --out"));
+        assert!(record(&["--out", "d", "--no-render"]).unwrap_err().to_string().contains("--no-render"));
+    }
+
+    #[test]
     fn npy_header_gives_the_row_count() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("s.npy");

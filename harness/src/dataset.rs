@@ -391,3 +391,94 @@ pub fn read_info(dir: &Path) -> Result<DatasetInfo> {
 pub fn episode_path(dir: &Path, meta: &EpisodeMeta) -> PathBuf {
     dir.join(EPISODES_DIR).join(format!("{}.safetensors", meta.key))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use geopredict_envs::messages::CameraObs;
+
+    fn obs(t: usize) -> Observation {
+        let cam = |name: &str, k: f64| CameraObs {
+            name: name.into(),
+            height: 3,
+            width: 4,
+            rgb: (0..36).map(|i| (i * 7 + t) as u8).collect(),
+            depth_m: (0..12).map(|i| 0.5 + i as f32 * 0.01 + t as f32).collect(),
+            intrinsics: [[k, 0.0, 2.0], [0.0, k, 1.5], [0.0, 0.0, 1.0]],
+            cam_to_world: [[1.0, 0.0, 0.0, t as f64], [0.0, 1.0, 0.0, 0.2], [0.0, 0.0, 1.0, 0.3], [0.0, 0.0, 0.0, 1.0]],
+        };
+        Observation {
+            cameras: vec![cam("agentview", 300.0), cam("robot0_eye_in_hand", 150.0)],
+            eef_pos: [0.1 * t as f64, -0.2, 1.0],
+            eef_quat_xyzw: [0.0, 0.0, 0.0, 1.0],
+            gripper_qpos: [0.04, -0.04],
+            joint_pos: [t as f64; 7],
+            keypoints: std::array::from_fn(|k| [k as f64, t as f64, 0.5]),
+            sim_state: vec![t as f64, 1.0, 2.0, 3.0],
+        }
+    }
+
+    fn meta(key: &str) -> EpisodeMeta {
+        EpisodeMeta {
+            key: key.into(),
+            suite: "libero-object".into(),
+            benchmark: "libero_object".into(),
+            task_index: 3,
+            task_name: "pick_up".into(),
+            instruction: "pick up".into(),
+            init_state_index: 5,
+            seed: 7,
+            steps: 0,
+            cameras: vec![],
+            bytes: 0,
+            source: "harness".into(),
+        }
+    }
+
+    #[test]
+    fn an_episode_reads_back_as_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let writer = DatasetWriter::open(dir.path(), StateLayout::EefPosAxisangleGripper).unwrap();
+        let observations: Vec<Observation> = (0..4).map(obs).collect();
+        let actions: Vec<[f32; 7]> = (0..3).map(|t| [t as f32, 0.5, -0.5, 0.0, 0.1, 0.2, 1.0]).collect();
+        let labels: Vec<[f32; 7]> = (0..3).map(|t| [t as f32, 0.25, -0.5, 0.0, 0.1, 0.2, 1.0]).collect();
+        let b = Buffer { meta: meta("libero-object_task03_init05"), obs: observations.clone(), actions: actions.clone(), labels: labels.clone() };
+        let written = writer.write(&b).unwrap();
+        assert_eq!(written.steps, 3, "T frames for T actions: the observation after the last is not a frame");
+        let path = episode_path(dir.path(), &written);
+        assert!(path.exists() && !path.with_extension("safetensors.partial").exists());
+
+        let ep = Episode::load(&path).unwrap();
+        assert_eq!(ep.meta, written);
+        assert_eq!((ep.action.clone(), ep.action_label.clone()), (actions, labels));
+        for (t, o) in observations[..3].iter().enumerate() {
+            assert_eq!(ep.keypoints[t], o.keypoints);
+            assert_eq!((ep.eef_pos[t], ep.joint_pos[t], &ep.sim_state[t]), (o.eef_pos, o.joint_pos, &o.sim_state));
+            assert_eq!(ep.state[t], transform::state(StateLayout::EefPosAxisangleGripper, o));
+            for (c, cam) in ep.cameras.iter().zip(&o.cameras) {
+                assert_eq!(c.name, cam.name);
+                assert_eq!(&c.rgb[t * 36..(t + 1) * 36], &cam.rgb[..]);
+                assert_eq!(&c.depth_m[t * 12..(t + 1) * 12], &cam.depth_m[..]);
+                assert_eq!((c.intrinsics, c.cam_to_world[t]), (cam.intrinsics, cam.cam_to_world));
+            }
+        }
+
+        let info = writer.write_index(3, &["agentview".into()], "expert:x", "abc").unwrap();
+        assert_eq!((info.episodes.len(), info.total_steps, info.total_bytes), (1, 3, written.bytes));
+        assert_eq!(read_info(dir.path()).unwrap(), info);
+        assert!(writer.has("libero-object_task03_init05") && !writer.has("libero-object_task03_init06"));
+    }
+
+    #[test]
+    fn corrupt_files_and_folders_are_named_in_the_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("x.safetensors");
+        std::fs::write(&bad, b"not a tensor file").unwrap();
+        let err = format!("{:#}", Episode::load(&bad).unwrap_err());
+        assert!(err.contains("x.safetensors") && err.contains("record again"), "{err}");
+        let err = read_info(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("not a dataset"), "{err}");
+        assert!(refuse_non_dataset(dir.path()).unwrap_err().to_string().contains("is not a dataset folder"));
+        assert!(refuse_non_dataset(&dir.path().join("new")).is_ok());
+    }
+}
