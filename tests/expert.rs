@@ -5,12 +5,12 @@ mod common;
 
 use std::path::Path;
 
-use common::{eval, eval_ok, python_tool, records, without_timing};
+use common::{eval, eval_ok, python_tool, records, rerun_cli, without_timing};
 use geopredict_harness::dataset::{self, Episode};
 use serde_json::Value;
 
 fn expert_run(out: &Path, suite: &str, extra: &[&str]) -> Vec<Value> {
-    let mut args = vec!["--suite", suite, "--tasks", "0", "--policy", "expert", "--rerun", "off", "--out", out.to_str().unwrap()];
+    let mut args = vec!["--suite", suite, "--tasks", "0", "--policy", "expert", "--out", out.to_str().unwrap()];
     args.extend_from_slice(extra);
     eval_ok(&args);
     records(out)
@@ -20,7 +20,7 @@ fn expert_run(out: &Path, suite: &str, extra: &[&str]) -> Vec<Value> {
 fn expert_solves_a_libero_object_and_a_libero_spatial_task_closed_loop() {
     let tmp = tempfile::tempdir().unwrap();
     for (suite, max_steps) in [("libero-object", 280), ("libero-spatial", 220)] {
-        let recs = expert_run(&tmp.path().join(suite), suite, &["--trials", "2", "--no-render"]);
+        let recs = expert_run(&tmp.path().join(suite), suite, &["--trials", "2", "--no-render", "--rerun", "off"]);
         assert_eq!(recs.len(), 2, "{suite}");
         for r in &recs {
             // Success is the env's own `done`, which ends the episode before the step limit.
@@ -39,8 +39,8 @@ fn rendering_does_not_change_what_the_expert_does() {
     // The render-free runs measure the expert; with the protocol's cameras on, the same
     // episode takes the same steps to the same end.
     let tmp = tempfile::tempdir().unwrap();
-    let plain = expert_run(&tmp.path().join("plain"), "libero-spatial", &["--trials", "1", "--no-render"]);
-    let rendered = expert_run(&tmp.path().join("rendered"), "libero-spatial", &["--trials", "1", "--fast-render"]);
+    let plain = expert_run(&tmp.path().join("plain"), "libero-spatial", &["--trials", "1", "--no-render", "--rerun", "off"]);
+    let rendered = expert_run(&tmp.path().join("rendered"), "libero-spatial", &["--trials", "1", "--fast-render", "--rerun", "all"]);
     let strip = |r: &Value| {
         let mut r = without_timing(r);
         r.as_object_mut().unwrap().remove("protocol_hash");
@@ -48,6 +48,15 @@ fn rendering_does_not_change_what_the_expert_does() {
     };
     assert_eq!(strip(&plain[0]), strip(&rendered[0]));
     assert_ne!(plain[0]["protocol_hash"], rendered[0]["protocol_hash"], "--no-render is stamped on results");
+
+    // The expert's episode is in Rerun like any policy's, with the plan phase of every step.
+    let rrd = tmp.path().join("rendered/recordings/libero-spatial_task00_init00.rrd");
+    let out = std::process::Command::new(rerun_cli()).args(["rrd", "print", "-v", rrd.to_str().unwrap()]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let printed = String::from_utf8_lossy(&out.stdout);
+    for column in ["/expert/phase@TextLog:", "/world/cameras/agentview/image/depth@DepthImage:", "/actions/executed@Scalars:"] {
+        assert!(printed.contains(column), "{column} in the recording");
+    }
 }
 
 #[test]
