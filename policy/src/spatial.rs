@@ -178,6 +178,16 @@ mod tests {
     use super::*;
     use candle_core::DType;
     use candle_nn::VarMap;
+    use rand::SeedableRng;
+    use rand_distr::Distribution;
+
+    /// Seeded normal draws: a test that fails on one draw fails on every run.
+    fn seeded_normal(seed: u64, std: f32, shape: &candle_core::Shape) -> Tensor {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let normal = rand_distr::Normal::new(0f32, std).unwrap();
+        let data: Vec<f32> = (0..shape.elem_count()).map(|_| normal.sample(&mut rng)).collect();
+        Tensor::from_vec(data, shape, &Device::Cpu).unwrap()
+    }
 
     fn tiny() -> GeoConfig {
         GeoConfig { voxel_size: 0.2, decoder_dim: 4, refine_gaussians: 3, ..GeoConfig::paper() }
@@ -223,11 +233,19 @@ mod tests {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         VoxelDecoder::new(&cfg, 12, vb.clone()).unwrap();
-        for var in vm.all_vars() {
-            var.set(&Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap()).unwrap();
+        // Weights small enough that no sigmoid saturates to exactly 0 or 1 in f32
+        // (unseeded draws at std 0.5 did, once in CI).
+        // VarMap is a hash map: seed each variable by its sorted name's rank.
+        let vars = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = vars.keys().collect();
+        names.sort();
+        for (n, name) in names.iter().enumerate() {
+            let var = &vars[*name];
+            var.set(&seeded_normal(n as u64, 0.2, var.shape())).unwrap();
         }
+        drop(vars);
         let dec = VoxelDecoder::new(&cfg, 12, vb).unwrap();
-        let spatial = Tensor::randn(0f32, 1., (cfg.num_spatial_tokens(), 12), &dev).unwrap();
+        let spatial = seeded_normal(99, 1.0, &(cfg.num_spatial_tokens(), 12).into());
         let f = dec.features(&spatial, &Tensor::zeros(12, DType::F32, &dev).unwrap()).unwrap();
         assert_eq!(f.dims(), &[320, 4]);
         let g = dec.gaussians(&f).unwrap().to_vec2::<f32>().unwrap();
