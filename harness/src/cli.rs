@@ -33,6 +33,10 @@ pub enum Command {
     /// each demo's recorded states are replayed in the env to render both cameras with depth
     /// and read the keypoints; the recorded actions are kept.
     ImportLibero(crate::import::ImportArgs),
+    /// Train a pi0 / GeoPredict policy on recorded datasets (config: tasks/train/*.toml).
+    /// The output folder is a checkpoint `--policy pi0|geopredict --checkpoint` loads;
+    /// rerunning the same command resumes from its last save.
+    Train(crate::train::TrainArgs),
     /// Install the pinned Python environment now (otherwise it happens on first use).
     Setup {
         #[arg(long, default_value = "reference")]

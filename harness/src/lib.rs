@@ -4,7 +4,7 @@
 //! ([`records`]), success tables ([`summary`]), Rerun recordings ([`recording`]), the speed
 //! benchmark ([`bench`]), the scripted expert's coverage ([`expert`]) and demonstration
 //! datasets ([`dataset`], recorded by `record`, imported from LIBERO's HDF5 by [`import`]).
-//! [`run::evaluate`] joins them for one evaluation.
+//! Training on those datasets is [`train`]. [`run::evaluate`] joins the rest for one evaluation.
 
 pub mod bench;
 pub mod cli;
@@ -18,5 +18,6 @@ pub mod records;
 pub mod run;
 pub mod stamp;
 pub mod summary;
+pub mod train;
 pub mod transform;
 pub mod workers;

@@ -33,6 +33,12 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             println!("dataset: {} episodes, {} steps, {:.1} MB in {}", d.episodes.len(), d.total_steps, d.total_bytes as f64 / 1e6, args.out.display());
             Ok(ExitCode::SUCCESS)
         }
+        Some(Command::Train(args)) => {
+            let r = geopredict_harness::train::run(&args)?;
+            let l = r.final_losses.map_or("-".into(), |l| format!("{:.4} (action {:.4}, track {:.4}, depth {:.4})", l[0], l[1], l[2], l[3]));
+            println!("checkpoint {} at step {}: loss {l}, {:.1} samples/s, {:.0} s", args.out.display(), r.step, r.samples_per_s, r.wall_s);
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Record(args)) => {
             let spec = args.lower()?;
             evaluate(&spec)

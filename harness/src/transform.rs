@@ -45,13 +45,17 @@ pub fn policy_observation(p: &Protocol, obs: &Observation, prompt: &str, noise_s
 /// Applies the image transform to an upright camera image. Protocols name transforms of the
 /// raw OpenGL frame, which is the upright image with its rows reversed.
 pub fn oriented(t: ImageTransform, cam: &CameraObs) -> (usize, usize, Vec<u8>) {
-    let (h, w) = (cam.height, cam.width);
-    let mut out = Vec::with_capacity(cam.rgb.len());
+    oriented_rgb(t, cam.height, cam.width, &cam.rgb)
+}
+
+/// [`oriented`] of an upright `h x w` RGB image (training reads recorded frames through it).
+pub fn oriented_rgb(t: ImageTransform, h: usize, w: usize, rgb: &[u8]) -> (usize, usize, Vec<u8>) {
+    let mut out = Vec::with_capacity(rgb.len());
     match t {
         // raw = upright[::-1]
         ImageTransform::None => {
             for r in (0..h).rev() {
-                out.extend_from_slice(&cam.rgb[r * w * 3..(r + 1) * w * 3]);
+                out.extend_from_slice(&rgb[r * w * 3..(r + 1) * w * 3]);
             }
         }
         // raw[::-1, ::-1] = upright[:, ::-1]
@@ -59,7 +63,7 @@ pub fn oriented(t: ImageTransform, cam: &CameraObs) -> (usize, usize, Vec<u8>) {
             for r in 0..h {
                 for c in (0..w).rev() {
                     let i = (r * w + c) * 3;
-                    out.extend_from_slice(&cam.rgb[i..i + 3]);
+                    out.extend_from_slice(&rgb[i..i + 3]);
                 }
             }
         }

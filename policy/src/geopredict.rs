@@ -44,13 +44,15 @@ impl GeoLayout {
     }
 }
 
-/// Ground truth of one example's depth camera over the H+1 steps.
+/// Ground truth of one camera at one future step `tau` of one example, seen from the
+/// camera's pose at that step (a wrist camera moves with the arm).
 #[derive(Debug, Clone)]
 pub struct DepthTarget {
+    pub tau: usize,
     pub camera: Camera,
     pub cam_to_world: [[f32; 4]; 4],
-    /// `[H+1][height * width]` metres.
-    pub depth: Vec<Vec<f32>>,
+    /// `[height * width]` metres.
+    pub depth: Vec<f32>,
 }
 
 /// Supervision for GeoPredict's two extra losses.
@@ -58,7 +60,11 @@ pub struct DepthTarget {
 pub struct GeoTargets {
     /// `[B, K, H+1, 3]` world metres: each keypoint now and at the H future steps.
     pub tracks: Tensor,
-    /// Per example, per depth-supervised camera.
+    /// `[B, H+1]`: 1 where step τ lies inside the episode, 0 past its end (no track loss
+    /// there); `None`: every step is real.
+    pub track_valid: Option<Tensor>,
+    /// Per example, every supervised (camera, step); the paper supervises both cameras at
+    /// every τ in 0..=H, a small config a few τ.
     pub depth: Vec<Vec<DepthTarget>>,
 }
 
@@ -126,7 +132,14 @@ impl GeoHeads {
     /// over the batch) and `L_depth` (masked L1 over examples, cameras and steps, Eq. 9).
     pub fn losses(&self, prefix_out: &Tensor, layout: &GeoLayout, targets: &GeoTargets) -> Result<(Tensor, Tensor)> {
         let pred = self.tracks(prefix_out, layout)?;
-        let track = (&pred - &targets.tracks)?.sqr()?.sum(candle_core::D::Minus1)?.mean_all()?;
+        let sq = (&pred - &targets.tracks)?.sqr()?.sum(candle_core::D::Minus1)?; // [B, K, H+1]
+        let track = match &targets.track_valid {
+            None => sq.mean_all()?,
+            Some(valid) => {
+                let n = valid.sum_all()?.to_scalar::<f32>()? * sq.dim(1)? as f32;
+                (sq.broadcast_mul(&valid.unsqueeze(1)?)?.sum_all()? / n.max(1.0) as f64)?
+            }
+        };
         let dev = prefix_out.device();
         let ws = Workspace::of(&self.cfg);
         let pred_host: Vec<Vec<Vec<f32>>> = if targets.depth.is_empty() {
@@ -136,9 +149,11 @@ impl GeoHeads {
         };
         let mut sum = Tensor::zeros((), DType::F32, dev)?;
         let mut count = 0f32;
-        for (b, cams) in targets.depth.iter().enumerate() {
-            let steps = cams.first().map_or(0, |c| c.depth.len());
-            for tau in 0..steps {
+        for (b, views) in targets.depth.iter().enumerate() {
+            let mut taus: Vec<usize> = views.iter().map(|v| v.tau).collect();
+            taus.sort_unstable();
+            taus.dedup();
+            for tau in taus {
                 // Keypoints predicted for this step select the refined voxels (no gradient
                 // through the selection, which is discrete).
                 let steps_per_kp = pred.dim(2)?;
@@ -149,13 +164,13 @@ impl GeoHeads {
                     })
                     .collect();
                 let g = self.gaussians(prefix_out, layout, b, tau, &kp)?;
-                for cam in cams {
-                    let mask = workspace_mask(&cam.depth[tau], &cam.camera, &cam.cam_to_world, &ws);
+                for view in views.iter().filter(|v| v.tau == tau) {
+                    let mask = workspace_mask(&view.depth, &view.camera, &view.cam_to_world, &ws);
                     count += mask.iter().sum::<f32>();
-                    let (h, w) = (cam.camera.height, cam.camera.width);
+                    let (h, w) = (view.camera.height, view.camera.width);
                     let mask = Tensor::from_vec(mask, (h, w), dev)?;
-                    let gt = Tensor::from_slice(&cam.depth[tau], (h, w), dev)?;
-                    let err = (render_depth(&g, &cam.camera)? - gt)?.abs()?;
+                    let gt = Tensor::from_slice(&view.depth, (h, w), dev)?;
+                    let err = (render_depth(&g, &view.camera)? - gt)?.abs()?;
                     sum = (sum + (err * mask)?.sum_all()?)?;
                 }
             }

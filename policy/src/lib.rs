@@ -26,7 +26,7 @@ pub mod track;
 pub mod train;
 mod zero;
 
-pub use policy::{noise_for_seed, Pi0Policy, ROBOT_ACTION_DIM};
+pub use policy::{model_inputs, noise_for_seed, prompt_tokens, Pi0Policy, ROBOT_ACTION_DIM};
 pub use zero::ZeroPolicy;
 
 /// One camera image as the policy is fed it (after the protocol's image transform).

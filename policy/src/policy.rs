@@ -68,75 +68,9 @@ impl Pi0Policy {
         Ok(Self { model, norm_stats, tokenizer, robot_action_dim: ROBOT_ACTION_DIM, predict_depth: false })
     }
 
-    fn tokens(&self, prompt: &str) -> Result<(Vec<u32>, Vec<bool>)> {
-        let len = self.model.cfg.max_token_len;
-        match &self.tokenizer {
-            Some(t) => Ok(t.tokenize_prompt(prompt, len)),
-            None if prompt.trim().is_empty() => {
-                // Gemma BOS alone; no tokenizer is needed to say nothing.
-                let mut ids = vec![0; len];
-                ids[0] = 2;
-                Ok((ids, (0..len).map(|i| i == 0).collect()))
-            }
-            None => anyhow::bail!(
-                "checkpoint has no tokenizer (looked for {TOKENIZER_FILES:?}); cannot tokenize prompt {prompt:?}"
-            ),
-        }
-    }
-
     /// Builds the batched model inputs (images, masks, tokens, normalised padded state).
     pub fn inputs(&self, batch: &[PolicyObservation]) -> Result<Pi0Inputs> {
-        let cfg = &self.model.cfg;
-        let dev = self.model.device();
-        let (b, size) = (batch.len(), cfg.vision.image_size);
-        let mut images = Vec::with_capacity(cfg.image_keys.len());
-        let mut image_masks = Vec::with_capacity(cfg.image_keys.len());
-        for key in &cfg.image_keys {
-            let mut data = Vec::with_capacity(b * size * size * 3);
-            let mut mask = Vec::with_capacity(b);
-            for obs in batch {
-                match obs.images.iter().find(|im| &im.key == key) {
-                    Some(im) => {
-                        anyhow::ensure!(im.rgb.len() == im.height * im.width * 3, "image {key}: {} bytes for {}x{}x3", im.rgb.len(), im.height, im.width);
-                        data.extend(image_to_model(&im.rgb, im.height, im.width, size));
-                        mask.push(true);
-                    }
-                    None => {
-                        data.extend(std::iter::repeat_n(-1.0f32, size * size * 3));
-                        mask.push(false);
-                    }
-                }
-            }
-            images.push(Tensor::from_vec(data, (b, size, size, 3), dev)?);
-            image_masks.push(mask);
-        }
-        let (mut ids, mut token_mask) = (Vec::new(), Vec::new());
-        let mut state = Vec::with_capacity(b * cfg.action_dim);
-        for obs in batch {
-            let (t, m) = self.tokens(&obs.prompt)?;
-            ids.extend(t);
-            token_mask.push(m);
-            let mut s = obs.state.clone();
-            if let Some(ns) = &self.norm_stats {
-                ns.state.normalize(&mut s);
-            }
-            state.extend(pad_to(&s, cfg.action_dim));
-        }
-        let keypoint_history = match &cfg.geopredict {
-            Some(geo) => {
-                let data: Vec<f32> = batch.iter().map(|o| history_window(o, geo.num_keypoints, geo.history_len)).collect::<Result<Vec<_>>>()?.concat();
-                Some(Tensor::from_vec(data, (b, geo.num_keypoints, geo.history_len, 3), dev)?)
-            }
-            None => None,
-        };
-        Ok(Pi0Inputs {
-            images,
-            image_masks,
-            tokens: Tensor::from_vec(ids, (b, cfg.max_token_len), dev)?,
-            token_mask,
-            state: Tensor::from_vec(state, (b, cfg.action_dim), dev)?,
-            keypoint_history,
-        })
+        model_inputs(&self.model.cfg, self.norm_stats.as_ref(), self.tokenizer.as_ref(), batch, self.model.device())
     }
 
     /// `[B, horizon, action_dim]` noise, one seeded RNG per observation.
@@ -163,6 +97,77 @@ fn history_window(obs: &PolicyObservation, k: usize, len: usize) -> Result<Vec<f
         }
     }
     Ok(out)
+}
+
+/// The prompt's token ids and real-token mask, `max_token_len` long.
+pub fn prompt_tokens(tokenizer: Option<&Tokenizer>, prompt: &str, len: usize) -> Result<(Vec<u32>, Vec<bool>)> {
+    match tokenizer {
+        Some(t) => Ok(t.tokenize_prompt(prompt, len)),
+        None if prompt.trim().is_empty() => {
+            // Gemma BOS alone; no tokenizer is needed to say nothing.
+            let mut ids = vec![0; len];
+            ids[0] = 2;
+            Ok((ids, (0..len).map(|i| i == 0).collect()))
+        }
+        None => anyhow::bail!(
+            "checkpoint has no tokenizer (looked for {TOKENIZER_FILES:?}); cannot tokenize prompt {prompt:?}"
+        ),
+    }
+}
+
+/// The batched model inputs (images, masks, tokens, normalised padded state, keypoint
+/// history) of `batch`: what inference feeds the model, and what training feeds it, so the
+/// two cannot differ.
+pub fn model_inputs(cfg: &Config, norm_stats: Option<&NormStats>, tokenizer: Option<&Tokenizer>, batch: &[PolicyObservation], dev: &Device) -> Result<Pi0Inputs> {
+    let (b, size) = (batch.len(), cfg.vision.image_size);
+    let mut images = Vec::with_capacity(cfg.image_keys.len());
+    let mut image_masks = Vec::with_capacity(cfg.image_keys.len());
+    for key in &cfg.image_keys {
+        let mut data = Vec::with_capacity(b * size * size * 3);
+        let mut mask = Vec::with_capacity(b);
+        for obs in batch {
+            match obs.images.iter().find(|im| &im.key == key) {
+                Some(im) => {
+                    anyhow::ensure!(im.rgb.len() == im.height * im.width * 3, "image {key}: {} bytes for {}x{}x3", im.rgb.len(), im.height, im.width);
+                    data.extend(image_to_model(&im.rgb, im.height, im.width, size));
+                    mask.push(true);
+                }
+                None => {
+                    data.extend(std::iter::repeat_n(-1.0f32, size * size * 3));
+                    mask.push(false);
+                }
+            }
+        }
+        images.push(Tensor::from_vec(data, (b, size, size, 3), dev)?);
+        image_masks.push(mask);
+    }
+    let (mut ids, mut token_mask) = (Vec::new(), Vec::new());
+    let mut state = Vec::with_capacity(b * cfg.action_dim);
+    for obs in batch {
+        let (t, m) = prompt_tokens(tokenizer, &obs.prompt, cfg.max_token_len)?;
+        ids.extend(t);
+        token_mask.push(m);
+        let mut s = obs.state.clone();
+        if let Some(ns) = norm_stats {
+            ns.state.normalize(&mut s);
+        }
+        state.extend(pad_to(&s, cfg.action_dim));
+    }
+    let keypoint_history = match &cfg.geopredict {
+        Some(geo) => {
+            let data: Vec<f32> = batch.iter().map(|o| history_window(o, geo.num_keypoints, geo.history_len)).collect::<Result<Vec<_>>>()?.concat();
+            Some(Tensor::from_vec(data, (b, geo.num_keypoints, geo.history_len, 3), dev)?)
+        }
+        None => None,
+    };
+    Ok(Pi0Inputs {
+        images,
+        image_masks,
+        tokens: Tensor::from_vec(ids, (b, cfg.max_token_len), dev)?,
+        token_mask,
+        state: Tensor::from_vec(state, (b, cfg.action_dim), dev)?,
+        keypoint_history,
+    })
 }
 
 impl Policy for Pi0Policy {
@@ -332,7 +337,7 @@ mod tests {
         // Samples are computed one by one, so batching changes nothing at all.
         assert_eq!(diff, 0.0, "batching changed the result by {diff}");
         assert_ne!(both[0], both[1]);
-        let (ids, mask) = p.tokens("pick up the bowl").unwrap();
+        let (ids, mask) = prompt_tokens(p.tokenizer.as_ref(), "pick up the bowl", p.model.cfg.max_token_len).unwrap();
         assert_eq!(ids[0], 2);
         assert_eq!(mask.iter().filter(|&&m| m).count(), 6);
 

@@ -2,14 +2,18 @@
 //! `u8/255*2-1`, camera masks, state/action normalisation with `norm_stats.json`, padding of
 //! state to the model's action dim and unpadding of the action chunk.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::path::Path;
 
-/// `mean`/`std` of one quantity (q01/q99 are read but pi0 does not use them).
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+/// `mean`/`std` of one quantity; q01/q99 are kept (openpi writes them; pi0 does not use them).
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 pub struct Stats {
     pub mean: Vec<f32>,
     pub std: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q01: Option<Vec<f32>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub q99: Option<Vec<f32>>,
 }
 
 impl Stats {
@@ -27,13 +31,13 @@ impl Stats {
     }
 }
 
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 pub struct NormStats {
     pub state: Stats,
     pub actions: Stats,
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, Serialize)]
 struct NormStatsFile {
     norm_stats: NormStats,
 }
@@ -45,6 +49,37 @@ impl NormStats {
         let f: NormStatsFile =
             serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("parsing {}: {e}", path.display()))?;
         Ok(f.norm_stats)
+    }
+
+    /// Writes openpi's `norm_stats.json` layout.
+    pub fn write(&self, path: &Path) -> anyhow::Result<()> {
+        let text = serde_json::to_string_pretty(&NormStatsFile { norm_stats: self.clone() })?;
+        std::fs::write(path, text).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
+    }
+
+    /// Per-dimension mean, std and 1st/99th percentiles (nearest rank) of `state` and
+    /// `actions` rows, as openpi's `compute_norm_stats` records them.
+    pub fn compute(state: &[Vec<f32>], actions: &[Vec<f32>]) -> anyhow::Result<Self> {
+        Ok(Self { state: Stats::of(state, "state")?, actions: Stats::of(actions, "actions")? })
+    }
+}
+
+impl Stats {
+    fn of(rows: &[Vec<f32>], what: &str) -> anyhow::Result<Self> {
+        anyhow::ensure!(!rows.is_empty(), "no {what} rows to compute norm stats from");
+        let dim = rows[0].len();
+        anyhow::ensure!(rows.iter().all(|r| r.len() == dim), "{what} rows differ in length");
+        let n = rows.len() as f64;
+        let (mut mean, mut std, mut q01, mut q99) = (vec![0f32; dim], vec![0f32; dim], vec![0f32; dim], vec![0f32; dim]);
+        for d in 0..dim {
+            let mut col: Vec<f64> = rows.iter().map(|r| r[d] as f64).collect();
+            let m = col.iter().sum::<f64>() / n;
+            let var = col.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
+            col.sort_by(|a, b| a.total_cmp(b));
+            let rank = |q: f64| col[((q * (n - 1.0)).round() as usize).min(col.len() - 1)] as f32;
+            (mean[d], std[d], q01[d], q99[d]) = (m as f32, var.sqrt() as f32, rank(0.01), rank(0.99));
+        }
+        Ok(Self { mean, std, q01: Some(q01), q99: Some(q99) })
     }
 }
 
@@ -63,10 +98,20 @@ pub fn image_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> V
     if height == size && width == size {
         return rgb.iter().map(|&b| to_f(b)).collect();
     }
+    resize_to_model(rgb, height, width, size).into_iter().map(to_f).collect()
+}
+
+/// The u8 image [`image_to_model`] scales: the resize rounds every value to a whole byte
+/// and pads with 0 (-1 after scaling), so `image_to_model(resize_to_model(x), size)` equals
+/// `image_to_model(x)` exactly. Training stores images at the model's size through this.
+pub fn resize_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> Vec<u8> {
+    if height == size && width == size {
+        return rgb.to_vec();
+    }
     let ratio = (width as f64 / size as f64).max(height as f64 / size as f64);
     let (rh, rw) = (((height as f64 / ratio) as usize).max(1), ((width as f64 / ratio) as usize).max(1));
     let (top, left) = ((size - rh) / 2, (size - rw) / 2);
-    let mut out = vec![-1.0f32; size * size * 3];
+    let mut out = vec![0u8; size * size * 3];
     let px = |y: usize, x: usize, c: usize| rgb[(y * width + x) * 3 + c] as f32;
     for y in 0..rh {
         let sy = ((y as f64 + 0.5) * height as f64 / rh as f64 - 0.5).clamp(0.0, (height - 1) as f64);
@@ -79,8 +124,7 @@ pub fn image_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> V
             for c in 0..3 {
                 let top_v = px(y0, x0, c) * (1.0 - fx) + px(y0, x1, c) * fx;
                 let bot_v = px(y1, x0, c) * (1.0 - fx) + px(y1, x1, c) * fx;
-                let v = (top_v * (1.0 - fy) + bot_v * fy).round().clamp(0.0, 255.0);
-                out[((top + y) * size + left + x) * 3 + c] = to_f(v as u8);
+                out[((top + y) * size + left + x) * 3 + c] = (top_v * (1.0 - fy) + bot_v * fy).round().clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -93,7 +137,7 @@ mod tests {
 
     #[test]
     fn normalisation_round_trips_and_uses_std_plus_eps() {
-        let s = Stats { mean: vec![1.0, 2.0], std: vec![2.0, 0.0] };
+        let s = Stats { mean: vec![1.0, 2.0], std: vec![2.0, 0.0], q01: None, q99: None };
         let mut x = vec![3.0, 2.0, 5.0];
         s.normalize(&mut x);
         assert!((x[0] - 2.0 / (2.0 + 1e-6)).abs() < 1e-6);
@@ -111,6 +155,9 @@ mod tests {
         assert_eq!(out[0], -1.0);
         assert_eq!(out[(2 * 8) * 3], 1.0);
         assert_eq!(out[(7 * 8 + 7) * 3 + 2], -1.0);
+        // Through the u8 resize: the same values.
+        let rgb: Vec<u8> = (0..5 * 7 * 3).map(|i| (i * 37 % 256) as u8).collect();
+        assert_eq!(image_to_model(&resize_to_model(&rgb, 5, 7, 4), 4, 4, 4), image_to_model(&rgb, 5, 7, 4));
         let same = image_to_model(&[0, 255, 51], 1, 1, 1);
         assert_eq!(same, vec![-1.0, 1.0, 51.0 / 255.0 * 2.0 - 1.0]);
     }
@@ -125,5 +172,13 @@ mod tests {
         let ns = NormStats::from_file(&p).unwrap();
         assert_eq!(ns.state.mean, vec![1.0]);
         assert_eq!(ns.actions.std, vec![1.0, 1.0]);
+        // Computed from rows, written, read back.
+        let rows: Vec<Vec<f32>> = (0..101).map(|i| vec![i as f32, 2.0]).collect();
+        let ns = NormStats::compute(&rows, &rows).unwrap();
+        assert_eq!((ns.state.mean[0], ns.state.mean[1], ns.state.std[1]), (50.0, 2.0, 0.0));
+        assert!((ns.state.std[0] - (850.0f32).sqrt()).abs() < 1e-3);
+        assert_eq!((ns.actions.q01.as_ref().unwrap()[0], ns.actions.q99.as_ref().unwrap()[0]), (1.0, 99.0));
+        ns.write(&p).unwrap();
+        assert_eq!(NormStats::from_file(&p).unwrap(), ns);
     }
 }

@@ -250,6 +250,13 @@ pub mod fixture {
     /// A small Gemma-like SentencePiece BPE model: `<pad>`=0, `<eos>`=1, `<bos>`=2, `<unk>`=3,
     /// then byte pieces, then normal pieces with scores.
     pub fn tiny_model_bytes() -> Vec<u8> {
+        let pieces = ["\n", "▁", "p", "i", "c", "k", "u", "t", "h", "e", "b", "o", "w", "l", "pi", "ck", "pick", "▁u", "▁up", "th", "▁th", "▁the", "ow", "bow", "bowl", "▁bowl"];
+        model_bytes(&pieces.map(String::from))
+    }
+
+    /// A Gemma-layout BPE model (`<pad>`, `<eos>`, `<bos>`, `<unk>`, 256 byte pieces, then
+    /// `normal` with falling scores, so earlier pieces merge first).
+    pub fn model_bytes(normal: &[String]) -> Vec<u8> {
         let mut pieces: Vec<(String, f32, i32)> = vec![
             ("<pad>".into(), 0.0, CONTROL),
             ("<eos>".into(), 0.0, CONTROL),
@@ -259,8 +266,8 @@ pub mod fixture {
         for b in 0..=255u32 {
             pieces.push((format!("<0x{b:02X}>"), 0.0, BYTE));
         }
-        for (i, p) in ["\n", "▁", "p", "i", "c", "k", "u", "t", "h", "e", "b", "o", "w", "l", "pi", "ck", "pick", "▁u", "▁up", "th", "▁th", "▁the", "ow", "bow", "bowl", "▁bowl"].iter().enumerate() {
-            pieces.push((p.to_string(), -(i as f32), NORMAL));
+        for (i, p) in normal.iter().enumerate() {
+            pieces.push((p.clone(), -(i as f32), NORMAL));
         }
         let mut out = Vec::new();
         for (text, score, kind) in pieces {
@@ -283,6 +290,47 @@ pub mod fixture {
     }
 }
 
+/// A SentencePiece BPE model whose vocabulary is the words of `texts` (after openpi's prompt
+/// cleaning), for models trained here from scratch: each word, with and without its leading
+/// `▁`, is one token, reached through merges of its prefixes; the characters are pieces and
+/// anything else falls back to bytes. The result is a real `.model` file: the policy loads it
+/// like PaliGemma's.
+pub fn vocabulary_model(texts: &[String]) -> Vec<u8> {
+    let mut words: Vec<String> = texts.iter().flat_map(|t| clean_prompt(t).split(' ').filter(|w| !w.is_empty()).map(str::to_string).collect::<Vec<_>>()).collect();
+    words.sort();
+    words.dedup();
+    let mut pieces: Vec<String> = vec!["\n".into(), "\u{2581}".into()];
+    let mut seen: std::collections::HashSet<String> = pieces.iter().cloned().collect();
+    let mut add = |p: String, pieces: &mut Vec<String>| {
+        if seen.insert(p.clone()) {
+            pieces.push(p);
+        }
+    };
+    for w in &words {
+        for c in w.chars() {
+            add(c.to_string(), &mut pieces);
+        }
+    }
+    // Prefixes, shortest first, so each merge step extends the word by one character.
+    let longest = words.iter().map(|w| w.chars().count() + 1).max().unwrap_or(0);
+    for len in 2..=longest {
+        for w in &words {
+            for form in [w.clone(), format!("\u{2581}{w}")] {
+                let chars: Vec<char> = form.chars().collect();
+                if chars.len() >= len {
+                    add(chars[..len].iter().collect(), &mut pieces);
+                }
+            }
+        }
+    }
+    // Longer pieces score higher: the BPE loop merges the longest known prefix first.
+    pieces.reverse();
+    let (control, rest): (Vec<String>, Vec<String>) = pieces.into_iter().partition(|p| p == "\n" || p == "\u{2581}");
+    let mut ordered = rest;
+    ordered.extend(control);
+    fixture::model_bytes(&ordered)
+}
+
 #[cfg(test)]
 mod tests {
     use super::fixture::*;
@@ -299,6 +347,21 @@ mod tests {
         assert_eq!(mask, vec![true, true, true, true, true, true, false, false]);
         // Out-of-vocabulary characters fall back to their UTF-8 bytes.
         assert_eq!(tok.encode("é"), vec![4 + 0xC3, 4 + 0xA9]);
+    }
+
+    #[test]
+    fn vocabulary_model_gives_one_token_per_known_word() {
+        let texts = vec!["pick up the alphabet soup and place it in the basket".to_string(), "pick up the ketchup".to_string()];
+        let tok = Tokenizer::from_bytes(&vocabulary_model(&texts)).unwrap();
+        let (ids, mask) = tok.tokenize_prompt("pick up the ketchup and place it in the basket", 16);
+        // BOS, 10 words, newline.
+        assert_eq!(mask.iter().filter(|&&m| m).count(), 12, "{ids:?}");
+        let the = tok.encode(" the");
+        assert_eq!(the.len(), 1);
+        assert_eq!(tok.encode("the").len(), 1);
+        assert_ne!(tok.encode("the"), the);
+        // An unknown word still tokenizes (characters, then bytes).
+        assert!(tok.encode("zebra!").len() >= 5);
     }
 
     #[test]

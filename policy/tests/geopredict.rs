@@ -75,12 +75,12 @@ fn one_training_step_lowers_the_total_loss_and_reaches_every_module() {
         .collect();
     let depth = [-0.3f32, 0.3]
         .iter()
-        .map(|&x| {
+        .flat_map(|&x| {
             let (camera, cam_to_world, d) = top_camera(x, 16);
-            DepthTarget { camera, cam_to_world, depth: vec![d; h + 1] }
+            (0..=h).map(move |tau| DepthTarget { tau, camera: camera.clone(), cam_to_world, depth: d.clone() })
         })
         .collect();
-    let targets = GeoTargets { tracks: Tensor::from_vec(tracks, (b, k, h + 1, 3), &dev).unwrap(), depth: vec![depth] };
+    let targets = GeoTargets { tracks: Tensor::from_vec(tracks, (b, k, h + 1, 3), &dev).unwrap(), track_valid: None, depth: vec![depth] };
 
     let loss_of = |t: &Trainable| t.model().unwrap().geo_loss(&inputs, &noise, &actions, &[0.4], &targets).unwrap();
     let before = loss_of(&trainable);

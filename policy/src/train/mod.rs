@@ -1,5 +1,8 @@
-//! Training-side glue: every weight as a candle `Var`, a seeded initialisation of the
-//! GeoPredict tensors a pi0 checkpoint lacks, and saving the result as a checkpoint.
+//! Training: every weight as a candle `Var` with a seeded initialisation of the tensors a
+//! checkpoint lacks (GeoPredict's, when starting from pi0; all of them, from scratch), the
+//! optimiser (`adamw`), the learning-rate schedule (`schedule`) and the training step,
+//! checkpoint writing and resuming (`trainer`). What a batch holds comes from the harness,
+//! which knows the datasets; nothing here knows a simulator.
 //!
 //! Gradients: the fused CPU kernels (GELU, softmax, attention, RMSNorm, LayerNorm, RoPE)
 //! record no backward, so each falls back to differentiable candle ops when its input tracks
@@ -15,6 +18,10 @@ use candle_nn::{VarBuilder, VarMap};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 
+pub mod adamw;
+pub mod schedule;
+pub mod trainer;
+
 pub struct Trainable {
     pub cfg: Config,
     pub varmap: VarMap,
@@ -23,8 +30,10 @@ pub struct Trainable {
 
 impl Trainable {
     /// Every checkpoint tensor becomes a `Var`. Tensors the model needs and the checkpoint
-    /// lacks (GeoPredict's, when starting from pi0) are initialised from `seed`: `[out, in]`
-    /// weights ~ N(0, 1/in), biases 0, queries and other tensors ~ N(0, 0.02²).
+    /// lacks (GeoPredict's, when starting from pi0; every one, from scratch) are initialised
+    /// from `seed`: `[out, in]` weights ~ N(0, 1/in), convolution kernels ~ N(0, 1/fan-in),
+    /// biases 0, LayerNorm scales 1 (RMSNorm stores `scale - 1`, so ~0 like the rest),
+    /// queries and other tensors ~ N(0, 0.02²).
     pub fn new(cfg: &Config, weights: Weights, seed: u64, dev: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         {
@@ -42,8 +51,15 @@ impl Trainable {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         for (name, var) in new {
             let dims = var.dims().to_vec();
+            let layer_norm = ["layer_norm1.weight", "layer_norm2.weight", "post_layernorm.weight"].iter().any(|s| name.ends_with(s));
+            if layer_norm {
+                var.set(&Tensor::ones(dims, DType::F32, dev)?)?;
+                continue;
+            }
             let std = if name.ends_with(".bias") {
                 0.0
+            } else if name.ends_with(".weight") && dims.len() == 4 {
+                (dims[1..].iter().product::<usize>() as f64).powf(-0.5)
             } else if name.ends_with(".weight") && dims.len() == 2 {
                 (dims[1] as f64).powf(-0.5)
             } else {
@@ -62,10 +78,16 @@ impl Trainable {
     }
 
     pub fn vars(&self) -> Vec<Var> {
+        self.named_vars().into_iter().map(|(_, v)| v).collect()
+    }
+
+    /// Every variable with its checkpoint name, sorted by name (a fixed order for the
+    /// optimiser's state).
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
         let data = self.varmap.data().lock().expect("varmap lock");
-        let mut named: Vec<(&String, &Var)> = data.iter().collect();
-        named.sort_by(|a, b| a.0.cmp(b.0));
-        named.into_iter().map(|(_, v)| v.clone()).collect()
+        let mut named: Vec<(String, Var)> = data.iter().map(|(n, v)| (n.clone(), v.clone())).collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        named
     }
 
     /// Writes `dir/model.safetensors` (canonical names) and `dir/config.json`.

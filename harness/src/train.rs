@@ -1,0 +1,659 @@
+//! `geopredict-eval train`: trains a pi0 / GeoPredict policy on recorded datasets.
+//!
+//! Data flow: dataset episodes ([`crate::dataset::Episode`]) → [`TrainEpisode`]s in memory
+//! (each camera through the evaluation protocol's own image transform and resize, then stored
+//! at the model's input size, so a training image equals the one an evaluation would feed) →
+//! one [`TrainBatch`] per step (seeded: sample order, augmentation, flow-matching noise and
+//! time are functions of (seed, sample number) only) → `policy::train::trainer::Trainer`.
+//!
+//! The output folder is a checkpoint `--policy pi0|geopredict --checkpoint` loads
+//! (`config.json`, `model.safetensors`, `norm_stats.json`, `tokenizer.model`) plus what makes
+//! it resumable and readable: `train_state.safetensors` (optimiser), `train.toml` (the
+//! config), `train.json` (data, progress, measurements), `losses.csv`, `losses.png`,
+//! `model_card.md`. Rerunning the same command resumes; another config or other data is
+//! refused before anything is written.
+
+use crate::dataset::{episode_path, read_info, Episode};
+use crate::protocol::Protocol;
+use crate::transform::{oriented_rgb, resize_with_pad};
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{Device, Tensor};
+use clap::Args;
+use geopredict_policy::config::Config;
+use geopredict_policy::geopredict::{DepthTarget, GeoTargets};
+use geopredict_policy::preprocess::{resize_to_model, NormStats};
+use geopredict_policy::rasterizer::Camera;
+use geopredict_policy::render_op::world_to_cam;
+use geopredict_policy::tokenizer::{vocabulary_model, Tokenizer};
+use geopredict_policy::train::trainer::{sample_time, OptimConfig, StepReport, TrainBatch, Trainer};
+use geopredict_policy::train::Trainable;
+use geopredict_policy::{model_inputs, PolicyImage, PolicyObservation};
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Training config (TOML; see tasks/train/*.toml): model dims, data, augmentation, optimiser.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Dataset folders (`record` / `import-libero` output).
+    #[arg(long, required = true, num_args = 1..)]
+    pub data: Vec<PathBuf>,
+    /// Checkpoint folder to write (and to resume from when it exists).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Stop after this many steps in all (default: the config's); the schedule stays the config's.
+    #[arg(long)]
+    pub steps: Option<u64>,
+}
+
+/// A training config file.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// One line on what this config is for.
+    pub description: String,
+    pub seed: u64,
+    pub steps: u64,
+    pub batch_size: usize,
+    /// Write the checkpoint every this many steps (and at the end).
+    pub save_every: u64,
+    pub data: DataConfig,
+    #[serde(default)]
+    pub augment: AugmentConfig,
+    pub optim: OptimConfig,
+    /// The model, in config.json's format (written there); `paligemma_lm.vocab_size = 0`
+    /// takes the vocabulary of the tokenizer built from the data's instructions.
+    pub model: toml::Table,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// The evaluation protocol whose inputs the model learns: image transform and size,
+    /// cameras and their keys, state layout, and replan_steps (the keypoint history spacing).
+    pub protocol: String,
+    /// Init states trained on (`all`, `0-39`, ...); the rest are held out for evaluation.
+    #[serde(default = "default_all")]
+    pub init_states: String,
+    /// Depth targets are `depth_size x depth_size` (nearest sample of the recorded depth).
+    #[serde(default = "default_depth_size")]
+    pub depth_size: usize,
+    /// Future steps τ whose depth is supervised (the paper: every τ in 0..=H).
+    #[serde(default)]
+    pub depth_steps: Vec<usize>,
+}
+
+fn default_all() -> String {
+    "all".into()
+}
+fn default_depth_size() -> usize {
+    32
+}
+
+/// Image augmentation (openpi's LIBERO training: random crop + resize on the third-person
+/// camera, colour jitter on every camera).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AugmentConfig {
+    /// Side of the random crop as a fraction of the image (1.0: none); resized back.
+    pub crop_scale: f32,
+    /// Factors drawn uniformly from [1 - x, 1 + x].
+    pub brightness: f32,
+    pub contrast: f32,
+    pub saturation: f32,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        Self { crop_scale: 0.95, brightness: 0.3, contrast: 0.4, saturation: 0.5 }
+    }
+}
+
+impl TrainConfig {
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read training config {}", path.display()))?;
+        let cfg: Self = toml::from_str(&text).with_context(|| format!("{} is not a valid training config", path.display()))?;
+        ensure!(cfg.batch_size > 0 && cfg.steps > 0 && cfg.save_every > 0, "{}: batch_size, steps and save_every must be positive", path.display());
+        Ok(cfg)
+    }
+
+    /// The model config as config.json holds it, with the vocabulary filled in.
+    pub fn model_json(&self, vocab_size: usize) -> Result<serde_json::Value> {
+        let mut json = serde_json::to_value(&self.model)?;
+        let lm = json.get_mut("paligemma_lm").and_then(|v| v.as_object_mut()).context("the config's [model.paligemma_lm] section is missing")?;
+        if lm.get("vocab_size").and_then(|v| v.as_u64()).unwrap_or(0) == 0 {
+            lm.insert("vocab_size".into(), vocab_size.into());
+        }
+        Ok(json)
+    }
+}
+
+/// One camera of one episode at the model's input size.
+struct CameraTrack {
+    /// The policy's image key (`base_0_rgb`, ...).
+    key: String,
+    /// `[T][size * size * 3]` after the protocol's transform and both resizes.
+    images: Vec<Vec<u8>>,
+    /// Depth target camera (intrinsics at `depth_size`) and its `[T][depth_size²]` depth.
+    camera: Camera,
+    cam_to_world: Vec<[[f32; 4]; 4]>,
+    depth: Vec<Vec<f32>>,
+}
+
+/// An episode as training reads it.
+struct TrainEpisode {
+    prompt: String,
+    cameras: Vec<CameraTrack>,
+    keypoints: Vec<Vec<[f32; 3]>>,
+    state: Vec<Vec<f32>>,
+    /// The clean expert action (`action_label`).
+    actions: Vec<[f32; 7]>,
+}
+
+impl TrainEpisode {
+    fn steps(&self) -> usize {
+        self.actions.len()
+    }
+}
+
+/// Depth by nearest sample: output pixel `r` reads input row `r f + f / 2`, so
+/// `c_out = (c_in - f / 2) / f`, `f_out = f_in / f` keep the geometry exact.
+fn depth_camera(intr: [[f64; 3]; 3], in_h: usize, in_w: usize, size: usize) -> Result<(Camera, usize, usize)> {
+    ensure!(in_h % size == 0 && in_w % size == 0, "recorded depth {in_h}x{in_w} is not a multiple of depth_size {size}");
+    let (fy, fx) = (in_h / size, in_w / size);
+    let k = [
+        [(intr[0][0] / fx as f64) as f32, 0.0, ((intr[0][2] - (fx / 2) as f64) / fx as f64) as f32],
+        [0.0, (intr[1][1] / fy as f64) as f32, ((intr[1][2] - (fy / 2) as f64) / fy as f64) as f32],
+        [0.0, 0.0, 1.0],
+    ];
+    Ok((Camera { intrinsics: k, world_to_cam: [[0.0; 4]; 4], height: size, width: size }, fy, fx))
+}
+
+fn load_episode(ep: &Episode, protocol: &Protocol, model_size: usize, depth_size: usize) -> Result<TrainEpisode> {
+    let t = ep.steps();
+    let mut cameras = Vec::new();
+    for cam in &ep.cameras {
+        let Some(key) = protocol.policy_cameras.get(&cam.name) else { continue };
+        let (h, w) = (cam.height, cam.width);
+        let images = (0..t)
+            .map(|i| {
+                let frame = &cam.rgb[i * h * w * 3..(i + 1) * h * w * 3];
+                let (h2, w2, rgb) = oriented_rgb(protocol.image_transform, h, w, frame);
+                let (h3, w3, rgb) = resize_with_pad(&rgb, h2, w2, protocol.policy_image_size, protocol.policy_image_size);
+                resize_to_model(&rgb, h3, w3, model_size)
+            })
+            .collect();
+        let (camera, fy, fx) = depth_camera(cam.intrinsics, h, w, depth_size)?;
+        let depth = (0..t)
+            .map(|i| {
+                let d = &cam.depth_m[i * h * w..(i + 1) * h * w];
+                (0..depth_size * depth_size).map(|p| d[((p / depth_size) * fy + fy / 2) * w + (p % depth_size) * fx + fx / 2]).collect()
+            })
+            .collect();
+        let cam_to_world = cam.cam_to_world.iter().map(|m| m.map(|r| r.map(|v| v as f32))).collect();
+        cameras.push(CameraTrack { key: key.clone(), images, camera, cam_to_world, depth });
+    }
+    ensure!(!cameras.is_empty(), "episode {} has none of the protocol's cameras {:?}", ep.meta.key, protocol.policy_cameras.keys().collect::<Vec<_>>());
+    Ok(TrainEpisode {
+        prompt: ep.meta.instruction.clone(),
+        cameras,
+        keypoints: ep.keypoints.iter().map(|k| k.iter().map(|p| p.map(|v| v as f32)).collect()).collect(),
+        state: ep.state.clone(),
+        actions: ep.action_label.clone(),
+    })
+}
+
+/// Everything a run trains on, and its fingerprint (dataset folders and episode keys).
+struct TrainData {
+    episodes: Vec<TrainEpisode>,
+    /// (episode, frame) of every sample.
+    samples: Vec<(usize, usize)>,
+    keys: Vec<String>,
+}
+
+fn load_data(args: &TrainArgs, cfg: &TrainConfig, protocol: &Protocol, model_size: usize) -> Result<TrainData> {
+    let init = crate::cli::parse_tasks(&cfg.data.init_states, usize::MAX).context("data.init_states")?;
+    let mut episodes = Vec::new();
+    let mut keys = Vec::new();
+    for dir in &args.data {
+        let info = read_info(dir)?;
+        ensure!(
+            info.state_layout == protocol.state,
+            "{} records state {:?} but protocol {} feeds {:?}: record it with that protocol",
+            dir.display(),
+            info.state_layout,
+            protocol.name,
+            protocol.state
+        );
+        for meta in &info.episodes {
+            if init.as_ref().is_some_and(|l| !l.contains(&meta.init_state_index)) {
+                continue;
+            }
+            let ep = Episode::load(&episode_path(dir, meta))?;
+            episodes.push(load_episode(&ep, protocol, model_size, cfg.data.depth_size)?);
+            keys.push(format!("{}/{}", dir.display(), meta.key));
+        }
+    }
+    ensure!(!episodes.is_empty(), "no episodes to train on in {:?} with init states {}", args.data, cfg.data.init_states);
+    let samples = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.steps()).map(move |t| (e, t))).collect();
+    Ok(TrainData { episodes, samples, keys })
+}
+
+/// A seeded generator per (seed, sample number, purpose): what a sample gets never depends
+/// on the batch it falls in or on where a run was resumed.
+fn rng_for(seed: u64, sample: u64, purpose: u64) -> rand::rngs::StdRng {
+    let mut x = seed ^ sample.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ purpose.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    x ^= x >> 31;
+    rand::rngs::StdRng::seed_from_u64(x)
+}
+
+/// Sample number `g`'s (episode, frame): epoch `g / N` is a seeded permutation of all samples.
+fn sample_at(seed: u64, n: usize, g: u64, cache: &mut Option<(u64, Vec<usize>)>) -> usize {
+    let epoch = g / n as u64;
+    if cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
+        let mut perm: Vec<usize> = (0..n).collect();
+        let mut rng = rng_for(seed, epoch, 1);
+        for i in (1..n).rev() {
+            perm.swap(i, rng.random_range(0..=i));
+        }
+        *cache = Some((epoch, perm));
+    }
+    cache.as_ref().unwrap().1[(g % n as u64) as usize]
+}
+
+/// Random crop (side `crop_scale`) resized back bilinearly, then brightness, contrast and
+/// saturation, on one `size x size` RGB image.
+fn augment(img: &[u8], size: usize, crop: bool, a: &AugmentConfig, rng: &mut impl Rng) -> Vec<u8> {
+    let mut f: Vec<f32> = img.iter().map(|&b| b as f32).collect();
+    if crop && a.crop_scale < 1.0 {
+        let side = (size as f32 * a.crop_scale).max(1.0);
+        let (y0, x0) = (rng.random_range(0.0..=(size as f32 - side)), rng.random_range(0.0..=(size as f32 - side)));
+        let src = f.clone();
+        let at = |y: usize, x: usize, c: usize| src[(y * size + x) * 3 + c];
+        for y in 0..size {
+            let sy = (y0 + (y as f32 + 0.5) * side / size as f32 - 0.5).clamp(0.0, (size - 1) as f32);
+            let (ya, fy) = (sy.floor() as usize, sy - sy.floor());
+            let yb = (ya + 1).min(size - 1);
+            for x in 0..size {
+                let sx = (x0 + (x as f32 + 0.5) * side / size as f32 - 0.5).clamp(0.0, (size - 1) as f32);
+                let (xa, fx) = (sx.floor() as usize, sx - sx.floor());
+                let xb = (xa + 1).min(size - 1);
+                for c in 0..3 {
+                    let top = at(ya, xa, c) * (1.0 - fx) + at(ya, xb, c) * fx;
+                    let bot = at(yb, xa, c) * (1.0 - fx) + at(yb, xb, c) * fx;
+                    f[(y * size + x) * 3 + c] = top * (1.0 - fy) + bot * fy;
+                }
+            }
+        }
+    }
+    let mut factor = |x: f32| if x > 0.0 { rng.random_range(1.0 - x..=1.0 + x) } else { 1.0 };
+    let (b, c, s) = (factor(a.brightness), factor(a.contrast), factor(a.saturation));
+    let mean = f.iter().sum::<f32>() / f.len() as f32;
+    for px in f.chunks_exact_mut(3) {
+        for v in px.iter_mut() {
+            *v = ((*v * b) - mean * b) * c + mean * b;
+        }
+        let gray = 0.299 * px[0] + 0.587 * px[1] + 0.114 * px[2];
+        for v in px.iter_mut() {
+            *v = gray + (*v - gray) * s;
+        }
+    }
+    f.into_iter().map(|v| v.round().clamp(0.0, 255.0) as u8).collect()
+}
+
+/// What a batch needs besides the samples.
+struct BatchContext<'a> {
+    cfg: &'a TrainConfig,
+    model: &'a Config,
+    norm: &'a NormStats,
+    tokenizer: &'a Tokenizer,
+    replan_steps: usize,
+    dev: &'a Device,
+}
+
+fn build_batch(cx: &BatchContext, data: &TrainData, first_sample: u64, perm: &mut Option<(u64, Vec<usize>)>) -> Result<TrainBatch> {
+    let (m, cfg) = (cx.model, cx.cfg);
+    let (b, h, d) = (cfg.batch_size, m.action_horizon, m.action_dim);
+    let size = m.vision.image_size;
+    let mut obs = Vec::with_capacity(b);
+    let (mut actions, mut valid, mut noise, mut time) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut tracks, mut depth) = (Vec::new(), Vec::new());
+    for i in 0..b as u64 {
+        let g = first_sample + i;
+        let (e, t) = data.samples[sample_at(cfg.seed, data.samples.len(), g, perm)];
+        let ep = &data.episodes[e];
+        let n = ep.steps();
+        let mut aug_rng = rng_for(cfg.seed, g, 2);
+        let images = ep
+            .cameras
+            .iter()
+            .map(|c| PolicyImage { key: c.key.clone(), height: size, width: size, rgb: augment(&c.images[t], size, !c.key.contains("wrist"), &cfg.augment, &mut aug_rng) })
+            .collect();
+        // The keypoints at the episode's earlier policy calls, as an evaluation collects them.
+        let history: Vec<Vec<[f32; 3]>> = (1..=t / cx.replan_steps).rev().map(|k| ep.keypoints[t - k * cx.replan_steps].clone()).collect();
+        obs.push(PolicyObservation {
+            images,
+            state: ep.state[t].clone(),
+            prompt: ep.prompt.clone(),
+            keypoints: ep.keypoints[t].clone(),
+            keypoint_history: history,
+            cameras: Vec::new(),
+            noise_seed: 0,
+        });
+        for k in 0..h {
+            let (a, ok) = if t + k < n { (ep.actions[t + k], 1.0) } else { (ep.actions[n - 1], 0.0) };
+            let mut a = a.to_vec();
+            cx.norm.actions.normalize(&mut a);
+            a.resize(d, 0.0);
+            actions.extend(a);
+            valid.push(ok);
+        }
+        let mut rng = rng_for(cfg.seed, g, 3);
+        noise.extend((0..h * d).map(|_| -> f32 { StandardNormal.sample(&mut rng) }));
+        time.push(sample_time(&mut rng));
+        if let Some(geo) = &m.geopredict {
+            let mut track_valid = Vec::with_capacity(h + 1);
+            for tau in 0..=h {
+                track_valid.push(if t + tau < n { 1.0f32 } else { 0.0 });
+            }
+            for kp in 0..geo.num_keypoints {
+                for tau in 0..=h {
+                    tracks.extend_from_slice(&ep.keypoints[(t + tau).min(n - 1)][kp]);
+                }
+            }
+            let mut views = Vec::new();
+            for &tau in cfg.data.depth_steps.iter().filter(|&&tau| tau <= h && t + tau < n) {
+                for c in &ep.cameras {
+                    let pose = c.cam_to_world[t + tau];
+                    views.push(DepthTarget { tau, camera: Camera { world_to_cam: world_to_cam(&pose), ..c.camera.clone() }, cam_to_world: pose, depth: c.depth[t + tau].clone() });
+                }
+            }
+            depth.push((views, track_valid));
+        }
+    }
+    let inputs = model_inputs(m, Some(cx.norm), Some(cx.tokenizer), &obs, cx.dev)?;
+    let geo = match &m.geopredict {
+        Some(g) => {
+            let track_valid: Vec<f32> = depth.iter().flat_map(|(_, v)| v.iter().copied()).collect();
+            Some(GeoTargets {
+                tracks: Tensor::from_vec(tracks, (b, g.num_keypoints, h + 1, 3), cx.dev)?,
+                track_valid: Some(Tensor::from_vec(track_valid, (b, h + 1), cx.dev)?),
+                depth: depth.into_iter().map(|(c, _)| c).collect(),
+            })
+        }
+        None => None,
+    };
+    Ok(TrainBatch {
+        inputs,
+        actions: Tensor::from_vec(actions, (b, h, d), cx.dev)?,
+        action_valid: Tensor::from_vec(valid, (b, h), cx.dev)?,
+        noise: Tensor::from_vec(noise, (b, h, d), cx.dev)?,
+        time,
+        geo,
+    })
+}
+
+/// `train.json`: what a checkpoint was trained on and how far it got.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrainRecord {
+    pub format: String,
+    /// sha256 of the config's canonical JSON: a resumed run must use the same config.
+    pub config_sha256: String,
+    pub data: Vec<String>,
+    /// Every episode trained on (dataset folder / key): a resumed run must see the same data.
+    pub episodes: Vec<String>,
+    pub init_states: String,
+    pub samples: usize,
+    pub num_params: usize,
+    pub step: u64,
+    /// Training wall time over every resumed part.
+    pub wall_s: f64,
+    pub samples_per_s: f64,
+    pub peak_rss_mb: f64,
+    pub last: Option<StepReport>,
+    /// Running means of the last 100 steps' losses.
+    pub final_losses: Option<[f32; 4]>,
+    pub harness: String,
+}
+
+const RECORD_FORMAT: &str = "geopredict-train/1";
+const CSV_HEADER: &str = "step,lr,loss_total,loss_action,loss_track,loss_depth,grad_norm,samples_per_s,wall_s";
+
+fn config_sha(cfg: &TrainConfig) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    let json = serde_json::to_string(&serde_json::to_value(cfg)?)?;
+    Ok(format!("{:x}", Sha256::digest(json.as_bytes())))
+}
+
+fn peak_rss_mb() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok()).map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Trains (or resumes) as `args` says; returns the record written to `train.json`.
+pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
+    let cfg = TrainConfig::load(&args.config)?;
+    let protocol = Protocol::load(&cfg.data.protocol)?;
+    let sha = config_sha(&cfg)?;
+    let out = &args.out;
+    let record_path = out.join("train.json");
+    let previous: Option<TrainRecord> = if record_path.exists() {
+        let text = std::fs::read_to_string(&record_path)?;
+        let r: TrainRecord = serde_json::from_str(&text).with_context(|| format!("{} is corrupt; delete {} to start over", record_path.display(), out.display()))?;
+        ensure!(r.format == RECORD_FORMAT, "{} is format {}, this harness writes {RECORD_FORMAT}", record_path.display(), r.format);
+        ensure!(r.config_sha256 == sha, "{} was trained with another config (sha256 {}); use a new --out or the same --config", out.display(), &r.config_sha256[..12]);
+        Some(r)
+    } else if out.exists() && std::fs::read_dir(out)?.next().is_some() {
+        bail!("{} exists and is not a training checkpoint (no train.json); choose a new --out (nothing was written)", out.display());
+    } else {
+        None
+    };
+    let total_steps = args.steps.unwrap_or(cfg.steps);
+    let dev = Device::Cpu;
+    let model_size: usize = cfg.model.get("vision").and_then(|v| v.get("image_size")).and_then(|v| v.as_integer()).context("the config's [model.vision] needs image_size")? as usize;
+
+    eprintln!("train: loading {:?} (init states {})", args.data, cfg.data.init_states);
+    let data = load_data(args, &cfg, &protocol, model_size)?;
+    if let Some(r) = &previous {
+        ensure!(r.episodes == data.keys, "{} was trained on other episodes ({} then, {} now); use a new --out or the same --data", out.display(), r.episodes.len(), data.keys.len());
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+
+    // Tokenizer and norm stats come from the data once and are kept with the checkpoint.
+    let tok_path = out.join("tokenizer.model");
+    let ns_path = out.join("norm_stats.json");
+    if previous.is_none() {
+        let prompts: Vec<String> = data.episodes.iter().map(|e| e.prompt.clone()).collect();
+        std::fs::write(&tok_path, vocabulary_model(&prompts))?;
+        let states: Vec<Vec<f32>> = data.episodes.iter().flat_map(|e| e.state.iter().cloned()).collect();
+        let actions: Vec<Vec<f32>> = data.episodes.iter().flat_map(|e| e.actions.iter().map(|a| a.to_vec())).collect();
+        NormStats::compute(&states, &actions)?.write(&ns_path)?;
+        std::fs::write(out.join("train.toml"), std::fs::read_to_string(&args.config)?)?;
+    }
+    let tokenizer = Tokenizer::from_file(&tok_path)?;
+    let norm = NormStats::from_file(&ns_path)?;
+    let model_json = cfg.model_json(tokenizer.vocab_size())?;
+    let model_cfg: Config = serde_json::from_value(model_json.clone()).context("the config's [model] section")?;
+    model_cfg.validate()?;
+
+    let mut trainer = match &previous {
+        Some(_) => Trainer::resume(out, &model_cfg, cfg.optim, &dev)?,
+        None => Trainer::new(Trainable::new(&model_cfg, Default::default(), cfg.seed, &dev)?, cfg.optim)?,
+    };
+    let start = trainer.step();
+    eprintln!(
+        "train: {} episodes, {} samples, {:.2} M parameters, batch {}, step {start} of {total_steps}",
+        data.episodes.len(),
+        data.samples.len(),
+        trainer.num_params() as f64 / 1e6,
+        cfg.batch_size
+    );
+
+    // losses.csv: keep the rows before the resumed step (a crash may have logged past the save).
+    let csv_path = out.join("losses.csv");
+    let mut rows: Vec<String> = match std::fs::read_to_string(&csv_path) {
+        Ok(text) => text.lines().skip(1).filter(|l| l.split(',').next().and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s < start)).map(str::to_string).collect(),
+        Err(_) => Vec::new(),
+    };
+    let mut csv = std::fs::File::create(&csv_path)?;
+    writeln!(csv, "{CSV_HEADER}")?;
+    for r in &rows {
+        writeln!(csv, "{r}")?;
+    }
+
+    let cx = BatchContext { cfg: &cfg, model: &model_cfg, norm: &norm, tokenizer: &tokenizer, replan_steps: protocol.replan_steps, dev: &dev };
+    let bar = indicatif::ProgressBar::new(total_steps);
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg} [{elapsed} < {eta}]").expect("template"));
+    bar.set_position(start);
+    let mut perm = None;
+    let wall_before = previous.as_ref().map_or(0.0, |r| r.wall_s);
+    let segment = std::time::Instant::now();
+    let mut last = previous.as_ref().and_then(|r| r.last);
+    let mut record = previous.clone();
+    let write_record = |trainer: &Trainer, last: Option<StepReport>, rows: &[String], wall: f64, done: u64| -> Result<TrainRecord> {
+        let means = final_means(rows);
+        let rec = TrainRecord {
+            format: RECORD_FORMAT.into(),
+            config_sha256: sha.clone(),
+            data: args.data.iter().map(|d| d.display().to_string()).collect(),
+            episodes: data.keys.clone(),
+            init_states: cfg.data.init_states.clone(),
+            samples: data.samples.len(),
+            num_params: trainer.num_params(),
+            step: trainer.step(),
+            wall_s: wall,
+            samples_per_s: if done > 0 { (done * cfg.batch_size as u64) as f64 / segment.elapsed().as_secs_f64() } else { previous.as_ref().map_or(0.0, |r| r.samples_per_s) },
+            peak_rss_mb: peak_rss_mb(),
+            last,
+            final_losses: means,
+            harness: format!("geopredict-eval {} ({})", env!("CARGO_PKG_VERSION"), crate::stamp::git_revision()),
+        };
+        let tmp = record_path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&rec)?)?;
+        std::fs::rename(&tmp, &record_path)?;
+        Ok(rec)
+    };
+    for step in start..total_steps {
+        let batch = build_batch(&cx, &data, step * cfg.batch_size as u64, &mut perm)?;
+        let rep = trainer.train_step(&batch).map_err(|e| anyhow::anyhow!("training step {step}: {e}"))?;
+        let elapsed = segment.elapsed().as_secs_f64();
+        let sps = ((step + 1 - start) * cfg.batch_size as u64) as f64 / elapsed;
+        let row = format!("{},{:e},{},{},{},{},{},{:.2},{:.1}", rep.step, rep.lr, rep.total, rep.action, rep.track, rep.depth, rep.grad_norm, sps, wall_before + elapsed);
+        writeln!(csv, "{row}")?;
+        rows.push(row);
+        last = Some(rep);
+        bar.set_message(format!("loss {:.4} (action {:.4} track {:.4} depth {:.4}) {sps:.1} samples/s", rep.total, rep.action, rep.track, rep.depth));
+        bar.inc(1);
+        let done = step + 1;
+        if done % cfg.save_every == 0 || done == total_steps {
+            csv.flush()?;
+            trainer.save(out, &model_json)?;
+            record = Some(write_record(&trainer, last, &rows, wall_before + segment.elapsed().as_secs_f64(), done - start)?);
+            plot(&csv_path, &out.join("losses.png"));
+        }
+    }
+    bar.finish();
+    if start >= total_steps {
+        eprintln!("train: {} is already at step {start}; nothing to do", out.display());
+    }
+    let record = match record {
+        Some(r) => r,
+        None => write_record(&trainer, last, &rows, wall_before, 0)?,
+    };
+    write_model_card(out, &cfg, &record, &model_cfg, &args.config)?;
+    Ok(record)
+}
+
+/// Running means of the last 100 rows: total, action, track, depth.
+fn final_means(rows: &[String]) -> Option<[f32; 4]> {
+    let tail = &rows[rows.len().saturating_sub(100)..];
+    if tail.is_empty() {
+        return None;
+    }
+    let mut acc = [0f32; 4];
+    for r in tail {
+        let v: Vec<f32> = r.split(',').skip(2).take(4).filter_map(|x| x.parse().ok()).collect();
+        for (a, x) in acc.iter_mut().zip(v) {
+            *a += x;
+        }
+    }
+    Some(acc.map(|a| a / tail.len() as f32))
+}
+
+/// losses.png through matplotlib in the pinned Python env; a plot that cannot be drawn is
+/// reported and skipped (the CSV holds the numbers).
+fn plot(csv: &Path, png: &Path) {
+    let result = (|| -> Result<()> {
+        let env = geopredict_envs::pyenv::ensure(geopredict_envs::pyenv::Stack::Reference)?;
+        let script = geopredict_envs::pyenv::project_root().join("envs/python/tools/plot_losses.py");
+        let out = std::process::Command::new(env.python()).arg(script).arg(csv).arg(png).output()?;
+        ensure!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
+        Ok(())
+    })();
+    if let Err(e) = result {
+        eprintln!("train: losses.png not drawn ({e:#}); losses.csv has the numbers");
+    }
+}
+
+fn write_model_card(out: &Path, cfg: &TrainConfig, r: &TrainRecord, m: &Config, config_path: &Path) -> Result<()> {
+    let f = m.flops_per_chunk();
+    let losses = r.final_losses.map_or("-".to_string(), |l| format!("total {:.4}, action {:.4}, track {:.4}, depth {:.4}", l[0], l[1], l[2], l[3]));
+    let geo = match &m.geopredict {
+        Some(g) => format!("GeoPredict: {} keypoints, history {}, {} spatial tokens ({:?} coarse voxels of {} m / {}), depth supervised at τ ∈ {:?} on {}x{} targets", g.num_keypoints, g.history_len, g.num_spatial_tokens(), g.coarse_dims(), g.voxel_size, g.downsample, cfg.data.depth_steps, cfg.data.depth_size, cfg.data.depth_size),
+        None => "pi0 only (no GeoPredict heads)".to_string(),
+    };
+    let card = format!(
+        "# Model card: {name}\n\n{desc}\n\n\
+         | | |\n|---|---|\n\
+         | model | pi0 in candle: SigLIP {vw}x{vd} (patch {p}, {img} px), LM {lw}x{ld}, action expert {ew}x{ed}, horizon {h}; {geo} |\n\
+         | parameters | {params:.2} M |\n\
+         | cost | {gf:.2} GFLOP per action chunk ({steps} denoising steps) |\n\
+         | data | {n_eps} episodes, {samples} samples, init states {init}, from {data} |\n\
+         | training | {step} steps of batch {bs} (seed {seed}), AdamW peak lr {lr:e}, warm-up {wu}, cosine to {end_lr:e} at {ds}, clip {clip} |\n\
+         | wall time | {wall:.0} s ({sps:.1} samples/s, peak RSS {rss:.0} MB) on this harness's machine |\n\
+         | final losses | {losses} (mean of the last 100 steps) |\n\
+         | harness | {harness} |\n\n\
+         Trained by `geopredict-eval train --config {cfgfile} --data ... --out ...`; `train.json`\n\
+         lists every episode, `losses.csv`/`losses.png` the curves. Evaluate with\n\
+         `geopredict-eval --policy {policy} --checkpoint <this folder>` on init states the data\n\
+         did not use.\n",
+        name = out.file_name().map_or("checkpoint".into(), |n| n.to_string_lossy().to_string()),
+        desc = cfg.description,
+        vw = m.vision.width,
+        vd = m.vision.depth,
+        p = m.vision.patch_size,
+        img = m.vision.image_size,
+        lw = m.paligemma_lm.width,
+        ld = m.paligemma_lm.depth,
+        ew = m.action_expert.width,
+        ed = m.action_expert.depth,
+        h = m.action_horizon,
+        params = r.num_params as f64 / 1e6,
+        gf = f.total() / 1e9,
+        steps = m.num_denoising_steps,
+        n_eps = r.episodes.len(),
+        samples = r.samples,
+        init = r.init_states,
+        data = r.data.join(", "),
+        step = r.step,
+        bs = cfg.batch_size,
+        seed = cfg.seed,
+        lr = cfg.optim.schedule.peak_lr,
+        wu = cfg.optim.schedule.warmup_steps,
+        end_lr = cfg.optim.schedule.end_lr,
+        ds = cfg.optim.schedule.decay_steps,
+        clip = cfg.optim.clip_grad_norm,
+        wall = r.wall_s,
+        sps = r.samples_per_s,
+        rss = r.peak_rss_mb,
+        harness = r.harness,
+        cfgfile = config_path.display(),
+        policy = if m.geopredict.is_some() { "geopredict" } else { "pi0" },
+    );
+    std::fs::write(out.join("model_card.md"), card)?;
+    Ok(())
+}

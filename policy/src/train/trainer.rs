@@ -1,0 +1,219 @@
+//! One training step (masked L_total, global-norm clipping, AdamW at the scheduled rate) and
+//! the checkpoint it writes: `model.safetensors` + `config.json` load as any pi0/GeoPredict
+//! checkpoint; `train_state.safetensors` holds the optimiser's moments and step, so a resumed
+//! run continues exactly where the uninterrupted one would be.
+
+use super::adamw::{AdamW, AdamWConfig};
+use super::schedule::Schedule;
+use super::Trainable;
+use crate::checkpoint::Weights;
+use crate::config::Config;
+use crate::geopredict::{total_loss, GeoLoss, GeoTargets};
+use crate::pi0::{Pi0, Pi0Inputs};
+use anyhow::Context;
+use candle_core::{DType, Device, Result, Tensor, Var};
+use safetensors::tensor::{Dtype, TensorView};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+/// Optimiser settings of a training config.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    #[serde(default)]
+    pub adamw: AdamWConfig,
+    pub schedule: Schedule,
+    /// Global gradient-norm clip (openpi: 1.0).
+    #[serde(default = "default_clip")]
+    pub clip_grad_norm: f64,
+}
+
+fn default_clip() -> f64 {
+    1.0
+}
+
+/// One batch, built by the caller (the harness builds it from recorded episodes).
+pub struct TrainBatch {
+    pub inputs: Pi0Inputs,
+    /// `[B, H, action_dim]`: normalised, zero-padded target actions.
+    pub actions: Tensor,
+    /// `[B, H]`: 1 for actions inside the episode, 0 for the padding past its end.
+    pub action_valid: Tensor,
+    /// `[B, H, action_dim]` flow-matching noise and the time of each example.
+    pub noise: Tensor,
+    pub time: Vec<f32>,
+    /// GeoPredict's targets (absent for a pi0 model).
+    pub geo: Option<GeoTargets>,
+}
+
+/// What one step reports.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct StepReport {
+    pub step: u64,
+    pub lr: f64,
+    pub action: f32,
+    pub track: f32,
+    pub depth: f32,
+    pub total: f32,
+    /// Before clipping.
+    pub grad_norm: f32,
+}
+
+/// openpi's flow-matching time: `t = 0.999 · Beta(1.5, 1) + 0.001`.
+pub fn sample_time(rng: &mut impl rand::Rng) -> f32 {
+    use rand_distr::Distribution;
+    let beta = rand_distr::Beta::new(1.5f32, 1.0).expect("valid Beta");
+    beta.sample(rng) * 0.999 + 0.001
+}
+
+/// `L_total` with the padding past each episode's end left out of `L_action` and `L_track`.
+pub fn masked_loss(model: &Pi0, batch: &TrainBatch) -> Result<GeoLoss> {
+    let out = model.compute_loss(&batch.inputs, &batch.noise, &batch.actions, &batch.time)?;
+    let n = batch.action_valid.sum_all()?.to_scalar::<f32>()?.max(1.0);
+    let action = ((&out.loss * &batch.action_valid)?.sum_all()? / n as f64)?;
+    match (&model.geo, &batch.geo, &out.geo) {
+        (Some(heads), Some(targets), Some(layout)) => {
+            let (track, depth) = heads.losses(&out.prefix_out, layout, targets)?;
+            total_loss(&heads.cfg.loss_weights, action, track, depth)
+        }
+        (Some(_), None, _) => Err(candle_core::Error::Msg("a GeoPredict model needs GeoPredict targets in its batch".into())),
+        _ => {
+            let zero = Tensor::zeros((), DType::F32, action.device())?;
+            Ok(GeoLoss { total: action.clone(), action, track: zero.clone(), depth: zero })
+        }
+    }
+}
+
+pub struct Trainer {
+    pub trainable: Trainable,
+    pub opt: AdamW,
+    pub cfg: OptimConfig,
+    names: Vec<String>,
+    vars: Vec<Var>,
+}
+
+const STATE_FILE: &str = "train_state.safetensors";
+const MODEL_FILE: &str = "model.safetensors";
+
+impl Trainer {
+    pub fn new(trainable: Trainable, cfg: OptimConfig) -> Result<Self> {
+        let (names, vars): (Vec<String>, Vec<Var>) = trainable.named_vars().into_iter().unzip();
+        let opt = AdamW::new(cfg.adamw, &vars)?;
+        Ok(Self { trainable, opt, cfg, names, vars })
+    }
+
+    /// Updates done so far.
+    pub fn step(&self) -> u64 {
+        self.opt.step
+    }
+
+    pub fn num_params(&self) -> usize {
+        self.vars.iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Forward, backward, clip, update.
+    pub fn train_step(&mut self, batch: &TrainBatch) -> Result<StepReport> {
+        let model = self.trainable.model()?;
+        let loss = masked_loss(&model, batch)?;
+        let grads = loss.total.backward()?;
+        let grads: Vec<Option<Tensor>> = self.vars.iter().map(|v| grads.get(v.as_tensor()).cloned()).collect();
+        let mut sq = 0f64;
+        for g in grads.iter().flatten() {
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+        let norm = sq.sqrt();
+        let grads = if norm > self.cfg.clip_grad_norm && norm.is_finite() {
+            let s = self.cfg.clip_grad_norm / norm;
+            grads.into_iter().map(|g| g.map(|g| g * s).transpose()).collect::<Result<Vec<_>>>()?
+        } else {
+            grads
+        };
+        if !norm.is_finite() {
+            return Err(candle_core::Error::Msg(format!("gradient norm is {norm} at step {}: the loss diverged", self.opt.step)));
+        }
+        let step = self.opt.step;
+        let lr = self.cfg.schedule.lr(step);
+        self.opt.update(&self.vars, &grads, lr)?;
+        let s = |t: &Tensor| t.to_scalar::<f32>();
+        Ok(StepReport { step, lr, action: s(&loss.action)?, track: s(&loss.track)?, depth: s(&loss.depth)?, total: s(&loss.total)?, grad_norm: norm as f32 })
+    }
+
+    /// Writes `dir/model.safetensors`, `dir/config.json` and `dir/train_state.safetensors`;
+    /// each file goes through `*.tmp` + rename, and both tensor files carry the step so that
+    /// a pair torn by a crash between the renames is refused on resume.
+    pub fn save(&self, dir: &Path, config_json: &serde_json::Value) -> anyhow::Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let step = self.opt.step.to_string();
+        let meta = HashMap::from([("step".to_string(), step)]);
+        let weights: Vec<(String, Tensor)> = self.names.iter().cloned().zip(self.vars.iter().map(|v| v.as_tensor().clone())).collect();
+        let mut state = Vec::with_capacity(2 * weights.len());
+        for (name, mo) in self.names.iter().zip(&self.opt.moments) {
+            state.push((format!("m.{name}"), mo.m.clone()));
+            state.push((format!("v.{name}"), mo.v.clone()));
+        }
+        write_atomic(&dir.join(STATE_FILE), &state, &meta)?;
+        write_atomic(&dir.join(MODEL_FILE), &weights, &meta)?;
+        let tmp = dir.join("config.json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(config_json)?)?;
+        std::fs::rename(&tmp, dir.join("config.json"))?;
+        Ok(())
+    }
+
+    /// Resumes from a directory [`Trainer::save`] wrote.
+    pub fn resume(dir: &Path, cfg: &Config, optim: OptimConfig, dev: &Device) -> anyhow::Result<Self> {
+        let model_path = dir.join(MODEL_FILE);
+        let state_path = dir.join(STATE_FILE);
+        let model_step = saved_step(&model_path)?;
+        let state_step = saved_step(&state_path)?;
+        anyhow::ensure!(
+            model_step == state_step,
+            "{} is at step {model_step} but {} at step {state_step}: the checkpoint was torn by a crash while saving; delete the folder to start over",
+            model_path.display(),
+            state_path.display()
+        );
+        let weights = Weights::load(&[model_path.clone()], dev)?;
+        let trainable = Trainable::new(cfg, weights, 0, dev)?;
+        let mut this = Self::new(trainable, optim)?;
+        anyhow::ensure!(
+            this.num_params() == saved_params(&model_path)?,
+            "{} does not hold exactly this config's tensors: it was trained with another model config",
+            model_path.display()
+        );
+        let state = candle_core::safetensors::load(&state_path, dev).with_context(|| format!("reading {}", state_path.display()))?;
+        for (name, mo) in this.names.iter().zip(this.opt.moments.iter_mut()) {
+            let get = |k: String| state.get(&k).cloned().with_context(|| format!("{} lacks {k}", state_path.display()));
+            mo.m = get(format!("m.{name}"))?;
+            mo.v = get(format!("v.{name}"))?;
+        }
+        this.opt.step = model_step;
+        Ok(this)
+    }
+}
+
+fn saved_step(path: &Path) -> anyhow::Result<u64> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).with_context(|| format!("{} is not a safetensors file", path.display()))?;
+    let step = meta.metadata().as_ref().and_then(|m| m.get("step").cloned());
+    step.and_then(|s| s.parse().ok()).with_context(|| format!("{} has no training step: not written by `geopredict-eval train`", path.display()))
+}
+
+fn saved_params(path: &Path) -> anyhow::Result<usize> {
+    let bytes = std::fs::read(path)?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)?;
+    Ok(st.tensors().iter().map(|(_, t)| t.shape().iter().product::<usize>()).sum())
+}
+
+/// f32 tensors to `path` via `path.tmp` and a rename, with `meta` in the header.
+fn write_atomic(path: &Path, tensors: &[(String, Tensor)], meta: &HashMap<String, String>) -> anyhow::Result<()> {
+    let mut bytes: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let v: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        bytes.push((name.clone(), t.dims().to_vec(), v.iter().flat_map(|x| x.to_le_bytes()).collect()));
+    }
+    let views = bytes.iter().map(|(n, s, b)| Ok((n.as_str(), TensorView::new(Dtype::F32, s.clone(), b)?))).collect::<anyhow::Result<Vec<_>>>()?;
+    let tmp: PathBuf = path.with_extension("safetensors.tmp");
+    safetensors::serialize_to_file(views, Some(meta.clone()), &tmp).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("moving {} into place", tmp.display()))?;
+    Ok(())
+}

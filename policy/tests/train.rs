@@ -1,0 +1,191 @@
+//! The trainer on a tiny GeoPredict model and a fixed (seeded) batch: a few steps lower each
+//! of the three losses; stopping, saving and resuming gives bit for bit the weights of an
+//! uninterrupted run; a saved checkpoint loads as a policy that returns exactly the actions
+//! of the in-memory model.
+
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::VarBuilder;
+use geopredict_policy::config::Config;
+use geopredict_policy::geopredict::{DepthTarget, GeoTargets};
+use geopredict_policy::pi0::{Pi0, Pi0Inputs};
+use geopredict_policy::rasterizer::Camera;
+use geopredict_policy::render_op::world_to_cam;
+use geopredict_policy::tokenizer::vocabulary_model;
+use geopredict_policy::train::adamw::AdamWConfig;
+use geopredict_policy::train::schedule::Schedule;
+use geopredict_policy::train::trainer::{OptimConfig, TrainBatch, Trainer};
+use geopredict_policy::train::Trainable;
+use geopredict_policy::{Pi0Policy, Policy, PolicyImage, PolicyObservation};
+
+fn randn(seed: u64, shape: impl Into<Shape>, std: f32) -> Tensor {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let shape = shape.into();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let normal = Normal::new(0.0f32, std).unwrap();
+    let v: Vec<f32> = (0..shape.elem_count()).map(|_| normal.sample(&mut rng)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+const VOCAB: usize = 300;
+
+fn config_json() -> serde_json::Value {
+    serde_json::json!({
+        "vision": {"width": 32, "depth": 1, "num_heads": 2, "mlp_dim": 64, "patch_size": 8, "image_size": 16},
+        "paligemma_lm": {"width": 32, "depth": 2, "mlp_dim": 64, "num_heads": 2, "num_kv_heads": 1, "head_dim": 16, "vocab_size": VOCAB},
+        "action_expert": {"width": 32, "depth": 2, "mlp_dim": 64, "num_heads": 2, "num_kv_heads": 1, "head_dim": 16},
+        "action_dim": 8, "action_horizon": 4, "max_token_len": 8, "num_denoising_steps": 3,
+        "image_keys": ["base_0_rgb", "left_wrist_0_rgb"],
+        "geopredict": {"history_len": 2, "track_hidden": 16, "voxel_size": 0.4, "decoder_dim": 8, "gaussians_per_voxel": 2, "refine_gaussians": 2}
+    })
+}
+
+fn optim() -> OptimConfig {
+    OptimConfig { adamw: AdamWConfig { weight_decay: 1e-4, ..Default::default() }, schedule: Schedule { warmup_steps: 2, peak_lr: 3e-3, decay_steps: 20, end_lr: 3e-4 }, clip_grad_norm: 1.0 }
+}
+
+/// A camera 1.2 m above the table plane (z = 0.9 m) looking straight down: depth 1.2 m.
+fn top_view(tau: usize, x: f32) -> DepthTarget {
+    let cam_to_world = [[1.0, 0.0, 0.0, x], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 2.1], [0.0, 0.0, 0.0, 1.0]];
+    let camera = Camera { intrinsics: [[6.4, 0.0, 4.0], [0.0, 6.4, 4.0], [0.0, 0.0, 1.0]], world_to_cam: world_to_cam(&cam_to_world), height: 8, width: 8 };
+    DepthTarget { tau, camera, cam_to_world, depth: vec![1.2; 64] }
+}
+
+fn batch(cfg: &Config) -> TrainBatch {
+    let dev = Device::Cpu;
+    let (b, h, d, k) = (2, cfg.action_horizon, cfg.action_dim, 8);
+    let size = cfg.vision.image_size;
+    let tracks: Vec<f32> = (0..b).flat_map(|e| (0..k).flat_map(move |kp| (0..=h).flat_map(move |tau| [-0.3 + 0.05 * tau as f32, -0.2 + 0.05 * kp as f32, 1.0 + 0.1 * e as f32]))).collect();
+    TrainBatch {
+        inputs: Pi0Inputs {
+            images: (0..2).map(|c| randn(c, (b, size, size, 3), 0.5)).collect(),
+            image_masks: vec![vec![true; b]; 2],
+            tokens: Tensor::new(&[[2u32, 270, 271, 260, 0, 0, 0, 0], [2, 272, 260, 0, 0, 0, 0, 0]], &dev).unwrap(),
+            token_mask: vec![(0..8).map(|i| i < 4).collect(), (0..8).map(|i| i < 3).collect()],
+            state: randn(10, (b, d), 1.0),
+            keypoint_history: Some((randn(11, (b, k, 2, 3), 0.05) + 1.0).unwrap()),
+        },
+        actions: randn(13, (b, h, d), 0.5),
+        // The second example's episode ends after 2 steps.
+        action_valid: Tensor::new(&[[1f32, 1.0, 1.0, 1.0], [1.0, 1.0, 0.0, 0.0]], &dev).unwrap(),
+        noise: randn(12, (b, h, d), 1.0),
+        time: vec![0.3, 0.7],
+        geo: Some(GeoTargets {
+            tracks: Tensor::from_vec(tracks, (b, k, h + 1, 3), &dev).unwrap(),
+            track_valid: Some(Tensor::new(&[[1f32, 1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 0.0, 0.0]], &dev).unwrap()),
+            depth: vec![vec![top_view(0, -0.2), top_view(4, 0.2)], vec![top_view(2, 0.0)]],
+        }),
+    }
+}
+
+fn new_trainer(cfg: &Config) -> Trainer {
+    Trainer::new(Trainable::new(cfg, Default::default(), 3, &Device::Cpu).unwrap(), optim()).unwrap()
+}
+
+fn weights(t: &Trainer) -> Vec<(String, Vec<f32>)> {
+    t.trainable.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect()
+}
+
+fn tmp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("gp-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn a_few_steps_lower_each_loss() {
+    let cfg: Config = serde_json::from_value(config_json()).unwrap();
+    cfg.validate().unwrap();
+    let b = batch(&cfg);
+    let mut t = new_trainer(&cfg);
+    let first = t.train_step(&b).unwrap();
+    assert!(first.action > 0.0 && first.track > 0.0 && first.depth > 0.0, "{first:?}");
+    let mut last = first;
+    for _ in 0..12 {
+        last = t.train_step(&b).unwrap();
+    }
+    println!("first {first:?}\nlast {last:?}");
+    assert!(last.action < first.action, "L_action {} -> {}", first.action, last.action);
+    assert!(last.track < first.track, "L_track {} -> {}", first.track, last.track);
+    assert!(last.depth < first.depth, "L_depth {} -> {}", first.depth, last.depth);
+    assert_eq!(last.step, 12);
+}
+
+#[test]
+fn resuming_gives_the_weights_of_an_uninterrupted_run() {
+    let cfg: Config = serde_json::from_value(config_json()).unwrap();
+    let b = batch(&cfg);
+    let mut straight = new_trainer(&cfg);
+    for _ in 0..4 {
+        straight.train_step(&b).unwrap();
+    }
+    let dir = tmp_dir("resume");
+    let mut first = new_trainer(&cfg);
+    for _ in 0..2 {
+        first.train_step(&b).unwrap();
+    }
+    first.save(&dir, &config_json()).unwrap();
+    drop(first);
+    let mut resumed = Trainer::resume(&dir, &cfg, optim(), &Device::Cpu).unwrap();
+    assert_eq!(resumed.step(), 2);
+    for _ in 0..2 {
+        resumed.train_step(&b).unwrap();
+    }
+    assert_eq!(resumed.step(), 4);
+    let (a, r) = (weights(&straight), weights(&resumed));
+    assert_eq!(a.len(), r.len());
+    for ((na, wa), (nr, wr)) in a.iter().zip(&r) {
+        assert_eq!(na, nr);
+        assert!(wa == wr, "{na} differs after resuming");
+    }
+    // A checkpoint whose two files disagree on the step is refused.
+    let mut other = new_trainer(&cfg);
+    other.train_step(&b).unwrap();
+    let torn = tmp_dir("torn");
+    other.save(&torn, &config_json()).unwrap();
+    std::fs::copy(dir.join("model.safetensors"), torn.join("model.safetensors")).unwrap();
+    let err = Trainer::resume(&torn, &cfg, optim(), &Device::Cpu).err().expect("torn checkpoint refused").to_string();
+    assert!(err.contains("torn"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&torn);
+}
+
+#[test]
+fn a_saved_checkpoint_loads_as_a_policy_with_the_in_memory_actions() {
+    let cfg: Config = serde_json::from_value(config_json()).unwrap();
+    let b = batch(&cfg);
+    let mut t = new_trainer(&cfg);
+    for _ in 0..3 {
+        t.train_step(&b).unwrap();
+    }
+    let dir = tmp_dir("load");
+    t.save(&dir, &config_json()).unwrap();
+    std::fs::write(dir.join("tokenizer.model"), vocabulary_model(&["pick up the bowl".to_string()])).unwrap();
+    let mut loaded = Pi0Policy::load(&dir).unwrap();
+    assert_eq!(loaded.name(), "geopredict");
+    // The in-memory model over the trained values (detached: the inference kernels).
+    let tensors = t.trainable.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().detach())).collect();
+    let model = Pi0::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).unwrap();
+    let mut in_memory = Pi0Policy { model, norm_stats: None, tokenizer: loaded.tokenizer.clone(), robot_action_dim: 7, predict_depth: false };
+    let obs = PolicyObservation {
+        images: ["base_0_rgb", "left_wrist_0_rgb"].iter().map(|k| PolicyImage { key: k.to_string(), height: 16, width: 16, rgb: (0..768).map(|i| (i * 7 % 256) as u8).collect() }).collect(),
+        state: vec![0.1; 8],
+        prompt: "pick up the bowl".into(),
+        keypoints: vec![[0.0, 0.1, 1.0]; 8],
+        keypoint_history: vec![vec![[0.0, 0.0, 1.0]; 8]],
+        cameras: Vec::new(),
+        noise_seed: 5,
+    };
+    let want = in_memory.infer(std::slice::from_ref(&obs)).unwrap();
+    let got = loaded.infer(std::slice::from_ref(&obs)).unwrap();
+    assert_eq!(got[0].actions.len(), 4);
+    assert_eq!(got[0].actions, want[0].actions);
+    assert_eq!(got[0].predictions, want[0].predictions);
+    // And the training moved the weights: a fresh model acts differently.
+    let fresh = new_trainer(&cfg);
+    let tensors = fresh.trainable.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().detach())).collect();
+    let model = Pi0::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).unwrap();
+    let mut untrained = Pi0Policy { model, norm_stats: None, tokenizer: loaded.tokenizer.clone(), robot_action_dim: 7, predict_depth: false };
+    assert_ne!(untrained.infer(std::slice::from_ref(&obs)).unwrap()[0].actions, want[0].actions);
+    let _ = std::fs::remove_dir_all(&dir);
+}
