@@ -139,6 +139,7 @@ fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> R
         suite: Some(args.suite.clone()),
         tasks: args.task.to_string(),
         trials: Some(args.episodes),
+        first_trial: 0,
         workers,
         policy: Some("zero".into()),
         expert_noise: 0.0,

@@ -88,6 +88,10 @@ pub struct RunArgs {
     /// Trials per task = init states 0..N-1 in order (default: the protocol's, 50 for openpi).
     #[arg(long)]
     pub trials: Option<usize>,
+    /// Start the trials at this init state: `--first-trial 40 --trials 10` runs init states
+    /// 40..49 (held-out states of a policy trained on 0..39).
+    #[arg(long, default_value_t = 0)]
+    pub first_trial: usize,
     /// Env worker processes (each ~2 GB RAM and ~1.3 cores while rendering).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -219,6 +223,8 @@ pub struct RunSpec {
     pub suites: Vec<Suite>,
     pub tasks: Option<Vec<usize>>,
     pub trials: usize,
+    /// Trials run init states `first_trial..first_trial + trials`.
+    pub first_trial: usize,
     pub workers: usize,
     pub policy: String,
     pub checkpoint: Option<PathBuf>,
@@ -263,12 +269,16 @@ impl RunArgs {
             Some(path) => npy_rows(path)?,
             None => suites.iter().map(|s| s.init_states).min().unwrap_or(0),
         };
-        let trials = self.trials.unwrap_or(protocol.default_trials.min(available));
+        if self.first_trial >= available {
+            bail!("--first-trial {} is out of range: init states are 0..{}", self.first_trial, available.saturating_sub(1));
+        }
+        let left = available - self.first_trial;
+        let trials = self.trials.unwrap_or(protocol.default_trials.min(left));
         if trials == 0 {
             bail!("--trials must be at least 1");
         }
-        if trials > available {
-            bail!("--trials {trials} exceeds the {available} init states available; use --trials {available} or fewer");
+        if trials > left {
+            bail!("--trials {trials} from init state {} exceeds the {available} init states available; use --trials {left} or fewer", self.first_trial);
         }
         if self.workers == 0 {
             bail!("--workers must be at least 1");
@@ -316,6 +326,7 @@ impl RunArgs {
             suites,
             tasks,
             trials,
+            first_trial: self.first_trial,
             workers: self.workers,
             policy,
             checkpoint: self.checkpoint.clone(),
@@ -417,6 +428,13 @@ mod tests {
         assert!(err.contains("task index 10 is out of range: the suite has tasks 0..9"), "{err}");
         let err = args(&["--suite", "libero-object", "--trials", "51"]).unwrap_err().to_string();
         assert!(err.contains("exceeds the 50 init states"), "{err}");
+        // Held-out init states: 40..49, and nothing past the last one.
+        let spec = args(&["--suite", "libero-object", "--first-trial", "40"]).unwrap();
+        assert_eq!((spec.first_trial, spec.trials), (40, 10));
+        let err = args(&["--suite", "libero-object", "--first-trial", "40", "--trials", "11"]).unwrap_err().to_string();
+        assert!(err.contains("use --trials 10 or fewer"), "{err}");
+        let err = args(&["--suite", "libero-object", "--first-trial", "50"]).unwrap_err().to_string();
+        assert!(err.contains("init states are 0..49"), "{err}");
     }
 
     #[test]

@@ -38,12 +38,12 @@ pub struct EpisodePlan {
     pub max_steps: usize,
 }
 
-/// Expands suites × tasks × trials into episodes, in the order the tables list them.
+/// Expands suites × tasks × init states into episodes, in the order the tables list them.
 pub fn plan_episodes(
     protocol: &Protocol,
     suites: &[Suite],
     tasks: Option<&[usize]>,
-    trials: usize,
+    init_states: std::ops::Range<usize>,
     init_states_file: Option<&PathBuf>,
 ) -> Result<Vec<EpisodePlan>> {
     let mut plan = Vec::new();
@@ -63,7 +63,7 @@ pub fn plan_episodes(
                 fast_render: protocol.fast_render,
                 init_states_file: init_states_file.cloned(),
             };
-            for init_state_index in 0..trials {
+            for init_state_index in init_states.clone() {
                 plan.push(EpisodePlan {
                     suite: suite.name.clone(),
                     env: env.clone(),
@@ -537,7 +537,7 @@ mod tests {
     #[test]
     fn plan_is_suites_then_tasks_then_init_states_in_order() {
         let p = Protocol::load("openpi").unwrap();
-        let plan = plan_episodes(&p, &resolve_suites("libero").unwrap(), Some(&[3, 1]), 2, None).unwrap();
+        let plan = plan_episodes(&p, &resolve_suites("libero").unwrap(), Some(&[3, 1]), 0..2, None).unwrap();
         assert_eq!(plan.len(), 4 * 2 * 2);
         let firsts: Vec<(usize, usize)> = plan[..4].iter().map(|e| (e.env.task_index, e.init_state_index)).collect();
         assert_eq!(firsts, [(3, 0), (3, 1), (1, 0), (1, 1)]);
@@ -549,7 +549,7 @@ mod tests {
     #[test]
     fn noise_seed_depends_on_episode_and_replan_only() {
         let p = Protocol::load("openpi").unwrap();
-        let plan = plan_episodes(&p, &resolve_suites("libero-goal").unwrap(), Some(&[0]), 2, None).unwrap();
+        let plan = plan_episodes(&p, &resolve_suites("libero-goal").unwrap(), Some(&[0]), 0..2, None).unwrap();
         assert_eq!(noise_seed(&plan[0], 3), noise_seed(&plan[0].clone(), 3));
         assert_ne!(noise_seed(&plan[0], 3), noise_seed(&plan[0], 4));
         assert_ne!(noise_seed(&plan[0], 0), noise_seed(&plan[1], 0));
@@ -558,7 +558,7 @@ mod tests {
     #[test]
     fn workers_keep_their_task_when_they_can() {
         let p = Protocol::load("openpi").unwrap();
-        let plan = plan_episodes(&p, &resolve_suites("libero-goal").unwrap(), Some(&[0, 1]), 2, None).unwrap();
+        let plan = plan_episodes(&p, &resolve_suites("libero-goal").unwrap(), Some(&[0, 1]), 0..2, None).unwrap();
         let mut q: VecDeque<(EpisodePlan, u32)> = plan.iter().cloned().map(|e| (e, 0)).collect();
         let task1 = plan[2].env.clone();
         let (next, _) = take_next(&mut q, Some(&task1)).unwrap();

@@ -80,7 +80,7 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> RunInfo {
 }
 
 pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
-    let plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.trials, spec.init_states.as_ref())?;
+    let plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.first_trial..spec.first_trial + spec.trials, spec.init_states.as_ref())?;
     let mut policy = match spec.expert {
         Some(_) => None,
         None => Some(make_policy(spec)?),

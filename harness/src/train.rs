@@ -19,7 +19,7 @@ use crate::transform::{oriented_rgb, resize_with_pad};
 use anyhow::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
-use geopredict_policy::config::Config;
+use geopredict_policy::config::{Config, DepthSource};
 use geopredict_policy::geopredict::{DepthTarget, GeoTargets};
 use geopredict_policy::preprocess::{resize_to_model, NormStats};
 use geopredict_policy::rasterizer::Camera;
@@ -217,8 +217,7 @@ struct TrainData {
 
 fn load_data(args: &TrainArgs, cfg: &TrainConfig, protocol: &Protocol, model_size: usize) -> Result<TrainData> {
     let init = crate::cli::parse_tasks(&cfg.data.init_states, usize::MAX).context("data.init_states")?;
-    let mut episodes = Vec::new();
-    let mut keys = Vec::new();
+    let mut jobs = Vec::new();
     for dir in &args.data {
         let info = read_info(dir)?;
         ensure!(
@@ -229,15 +228,20 @@ fn load_data(args: &TrainArgs, cfg: &TrainConfig, protocol: &Protocol, model_siz
             protocol.name,
             protocol.state
         );
-        for meta in &info.episodes {
+        for meta in info.episodes {
             if init.as_ref().is_some_and(|l| !l.contains(&meta.init_state_index)) {
                 continue;
             }
-            let ep = Episode::load(&episode_path(dir, meta))?;
-            episodes.push(load_episode(&ep, protocol, model_size, cfg.data.depth_size)?);
-            keys.push(format!("{}/{}", dir.display(), meta.key));
+            jobs.push((dir.clone(), meta));
         }
     }
+    // Decoding and resizing every frame is the slow part of loading: one episode per task.
+    use rayon::prelude::*;
+    let episodes = jobs
+        .par_iter()
+        .map(|(dir, meta)| load_episode(&Episode::load(&episode_path(dir, meta))?, protocol, model_size, cfg.data.depth_size))
+        .collect::<Result<Vec<_>>>()?;
+    let keys: Vec<String> = jobs.iter().map(|(dir, meta)| format!("{}/{}", dir.display(), meta.key)).collect();
     ensure!(!episodes.is_empty(), "no episodes to train on in {:?} with init states {}", args.data, cfg.data.init_states);
     let samples = episodes.iter().enumerate().flat_map(|(e, ep)| (0..ep.steps()).map(move |t| (e, t))).collect();
     Ok(TrainData { episodes, samples, keys })
@@ -320,7 +324,8 @@ fn build_batch(cx: &BatchContext, data: &TrainData, first_sample: u64, perm: &mu
     let (b, h, d) = (cfg.batch_size, m.action_horizon, m.action_dim);
     let size = m.vision.image_size;
     let mut obs = Vec::with_capacity(b);
-    let (mut actions, mut valid, mut noise, mut time) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut actions, mut noise, mut time) = (Vec::new(), Vec::new(), Vec::new());
+    let mut valid: Vec<f32> = Vec::new();
     let (mut tracks, mut depth) = (Vec::new(), Vec::new());
     for i in 0..b as u64 {
         let g = first_sample + i;
@@ -366,7 +371,8 @@ fn build_batch(cx: &BatchContext, data: &TrainData, first_sample: u64, perm: &mu
                 }
             }
             let mut views = Vec::new();
-            for &tau in cfg.data.depth_steps.iter().filter(|&&tau| tau <= h && t + tau < n) {
+            let depth_steps = if geo.depth == DepthSource::None { &[][..] } else { &cfg.data.depth_steps[..] };
+            for &tau in depth_steps.iter().filter(|&&tau| tau <= h && t + tau < n) {
                 for c in &ep.cameras {
                     let pose = c.cam_to_world[t + tau];
                     views.push(DepthTarget { tau, camera: Camera { world_to_cam: world_to_cam(&pose), ..c.camera.clone() }, cam_to_world: pose, depth: c.depth[t + tau].clone() });
@@ -537,6 +543,12 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
         std::fs::rename(&tmp, &record_path)?;
         Ok(rec)
     };
+    if previous.is_none() {
+        // A new folder is a complete step-0 checkpoint from the start: an interrupted first
+        // save-interval resumes instead of leaving a folder that is neither new nor resumable.
+        trainer.save(out, &model_json)?;
+        record = Some(write_record(&trainer, None, &rows, 0.0, 0)?);
+    }
     for step in start..total_steps {
         let batch = build_batch(&cx, &data, step * cfg.batch_size as u64, &mut perm)?;
         let rep = trainer.train_step(&batch).map_err(|e| anyhow::anyhow!("training step {step}: {e}"))?;

@@ -112,6 +112,31 @@ pub struct GeoConfig {
     pub refine_gaussians: usize,
     #[serde(default)]
     pub loss_weights: LossWeights,
+    /// Ablations (paper Table 3): the history track tokens (block 2) ...
+    #[serde(default = "default_true")]
+    pub history: bool,
+    /// ... the future track queries and L_track ...
+    #[serde(default = "default_true")]
+    pub future_tracks: bool,
+    /// ... and which Gaussians L_depth renders: none (no spatial queries, no voxel decoder),
+    /// `init` (G^init) or `total` (G^init plus the refinement around predicted keypoints;
+    /// needs the future tracks).
+    #[serde(default)]
+    pub depth: DepthSource,
+}
+
+/// What GeoPredict's depth loss renders (paper Table 3's last two columns).
+#[derive(Debug, Clone, Copy, Default, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum DepthSource {
+    None,
+    Init,
+    #[default]
+    Total,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// lambda_1..3 of L_total (paper: all 1.0).
@@ -189,7 +214,19 @@ impl GeoConfig {
 
     /// Tokens GeoPredict adds to the prefix: K history + K future track + spatial queries.
     pub fn extra_tokens(&self) -> usize {
-        2 * self.num_keypoints + self.num_spatial_tokens()
+        self.history_tokens() + self.future_tokens() + self.spatial_tokens()
+    }
+
+    /// Tokens in the prefix per block: history (block 2), future track queries and spatial
+    /// queries (block 3); 0 where an ablation turns the part off.
+    pub fn history_tokens(&self) -> usize {
+        if self.history { self.num_keypoints } else { 0 }
+    }
+    pub fn future_tokens(&self) -> usize {
+        if self.future_tracks { self.num_keypoints } else { 0 }
+    }
+    pub fn spatial_tokens(&self) -> usize {
+        if self.depth == DepthSource::None { 0 } else { self.num_spatial_tokens() }
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -197,6 +234,11 @@ impl GeoConfig {
         anyhow::ensure!(self.voxel_size > 0.0, "geopredict: voxel_size must be > 0");
         anyhow::ensure!(self.downsample.is_power_of_two(), "geopredict: downsample must be a power of two (the decoder upsamples by 2 per stage)");
         anyhow::ensure!(self.fine_dims().iter().all(|&f| f > 0), "geopredict: workspace smaller than one voxel");
+        anyhow::ensure!(
+            self.depth != DepthSource::Total || self.future_tracks,
+            "geopredict: depth = \"total\" refines around predicted keypoints and needs future_tracks = true (use depth = \"init\")"
+        );
+        anyhow::ensure!(self.extra_tokens() > 0, "geopredict: history, future_tracks and depth are all off; drop the geopredict section for plain pi0");
         Ok(())
     }
 }

@@ -18,29 +18,35 @@
 //!   `voxel_decoder.gaussian_head` `[11 N_G, C']`; `voxel_decoder.refine.fc1` `[C', C']`,
 //!   `.fc2` `[11 N_G', C']`
 
-use crate::config::{GeoConfig, LossWeights};
+use crate::config::{DepthSource, GeoConfig, LossWeights};
 use crate::rasterizer::Camera;
 use crate::render_op::{render_depth, workspace_mask};
 use crate::spatial::{refine_voxels, SpatialQueries, VoxelDecoder};
-use crate::track::{TrackDecoder, TrackEncoder, Workspace};
+use crate::track::{sinusoid, TrackDecoder, TrackEncoder, Workspace};
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
-/// Where GeoPredict's tokens sit in the prefix stream.
+/// Where GeoPredict's tokens sit in the prefix stream (a count is 0 where an ablation turns
+/// that part off).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GeoLayout {
-    /// Index of the first history token; K history, then K future, then N spatial tokens.
+    /// Index of the first GeoPredict token: `history` history tokens, then `future` future
+    /// track queries, then `spatial` spatial queries.
     pub start: usize,
-    pub keypoints: usize,
+    pub history: usize,
+    pub future: usize,
     pub spatial: usize,
 }
 
 impl GeoLayout {
-    pub fn future(&self) -> usize {
-        self.start + self.keypoints
+    pub fn of(cfg: &GeoConfig, start: usize) -> Self {
+        Self { start, history: cfg.history_tokens(), future: cfg.future_tokens(), spatial: cfg.spatial_tokens() }
+    }
+    pub fn future_start(&self) -> usize {
+        self.start + self.history
     }
     pub fn spatial_start(&self) -> usize {
-        self.start + 2 * self.keypoints
+        self.start + self.history + self.future
     }
 }
 
@@ -76,78 +82,111 @@ pub struct GeoLoss {
     pub total: Tensor,
 }
 
+/// The parts an ablation turns off are `None` and have no tensors in the checkpoint.
 #[derive(Debug, Clone)]
 pub struct GeoHeads {
     pub cfg: GeoConfig,
-    track_encoder: TrackEncoder,
-    future_queries: Tensor,
-    track_decoder: TrackDecoder,
-    spatial: SpatialQueries,
-    voxel_decoder: VoxelDecoder,
+    track_encoder: Option<TrackEncoder>,
+    future_queries: Option<Tensor>,
+    track_decoder: Option<TrackDecoder>,
+    spatial: Option<SpatialQueries>,
+    voxel_decoder: Option<VoxelDecoder>,
+    /// `PE^time` `[H+1, W]` (the track decoder's and the voxel decoder's).
+    time_pe: Tensor,
 }
 
 impl GeoHeads {
     /// `width`/`heads`: the LM's; `horizon`: H. `vb` points at `geopredict`.
     pub fn new(cfg: &GeoConfig, width: usize, heads: usize, horizon: usize, vb: VarBuilder) -> Result<Self> {
+        let depth = cfg.depth != DepthSource::None;
         Ok(Self {
             cfg: cfg.clone(),
-            track_encoder: TrackEncoder::new(cfg, width, heads, vb.pp("track_encoder"))?,
-            future_queries: vb.get((cfg.num_keypoints, width), "future_track_queries")?,
-            track_decoder: TrackDecoder::new(cfg, width, horizon + 1, vb.pp("track_decoder"))?,
-            spatial: SpatialQueries::new(cfg, width, vb.clone())?,
-            voxel_decoder: VoxelDecoder::new(cfg, width, vb.pp("voxel_decoder"))?,
+            track_encoder: cfg.history.then(|| TrackEncoder::new(cfg, width, heads, vb.pp("track_encoder"))).transpose()?,
+            future_queries: cfg.future_tracks.then(|| vb.get((cfg.num_keypoints, width), "future_track_queries")).transpose()?,
+            track_decoder: cfg.future_tracks.then(|| TrackDecoder::new(cfg, width, horizon + 1, vb.pp("track_decoder"))).transpose()?,
+            spatial: depth.then(|| SpatialQueries::new(cfg, width, vb.clone())).transpose()?,
+            voxel_decoder: depth.then(|| VoxelDecoder::new(cfg, width, vb.pp("voxel_decoder"))).transpose()?,
+            time_pe: Tensor::from_vec(sinusoid(horizon + 1, width), (horizon + 1, width), vb.device())?,
         })
     }
 
     /// Block 2 (`[B, K, W]` history tokens from `history` `[B, K, T, 3]`) and block 3
-    /// (`[B, K + N, W]` future track and spatial queries).
-    pub fn blocks(&self, history: &Tensor) -> Result<(Tensor, Tensor)> {
+    /// (`[B, K + N, W]` future track and spatial queries); `None` for a block an ablation
+    /// empties.
+    pub fn blocks(&self, history: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let b = history.dim(0)?;
-        let hist = self.track_encoder.forward(history)?;
-        let queries = Tensor::cat(&[&self.future_queries, &self.spatial.tokens()?], 0)?;
-        let queries = queries.unsqueeze(0)?.broadcast_as((b, queries.dim(0)?, queries.dim(1)?))?.contiguous()?;
+        let hist = self.track_encoder.as_ref().map(|e| e.forward(history)).transpose()?;
+        let mut parts = Vec::new();
+        if let Some(q) = &self.future_queries {
+            parts.push(q.clone());
+        }
+        if let Some(sp) = &self.spatial {
+            parts.push(sp.tokens()?);
+        }
+        let queries = if parts.is_empty() {
+            None
+        } else {
+            let q = Tensor::cat(&parts, 0)?;
+            Some(q.unsqueeze(0)?.broadcast_as((b, q.dim(0)?, q.dim(1)?))?.contiguous()?)
+        };
         Ok((hist, queries))
     }
 
-    /// Predicted tracks `[B, K, H+1, 3]` (world metres) from the LM's final-normed prefix output.
-    pub fn tracks(&self, prefix_out: &Tensor, layout: &GeoLayout) -> Result<Tensor> {
-        self.track_decoder.forward(&prefix_out.narrow(1, layout.future(), layout.keypoints)?)
+    /// Predicted tracks `[B, K, H+1, 3]` (world metres) from the LM's final-normed prefix
+    /// output; `None` without future track queries.
+    pub fn tracks(&self, prefix_out: &Tensor, layout: &GeoLayout) -> Result<Option<Tensor>> {
+        match &self.track_decoder {
+            Some(d) => d.forward(&prefix_out.narrow(1, layout.future_start(), layout.future)?).map(Some),
+            None => Ok(None),
+        }
     }
 
     /// `G^total` of example `b` at step `tau`: `[n, 11]` (initial Gaussians of every fine
     /// voxel, then the refined ones of the voxels holding a predicted keypoint).
     pub fn gaussians(&self, prefix_out: &Tensor, layout: &GeoLayout, b: usize, tau: usize, keypoints: &[[f32; 3]]) -> Result<Tensor> {
+        let decoder = self.voxel_decoder.as_ref().ok_or_else(|| candle_core::Error::Msg("this GeoPredict config has no depth head (depth = \"none\")".into()))?;
         let spatial = prefix_out.get(b)?.narrow(0, layout.spatial_start(), layout.spatial)?;
-        let pe = self.track_decoder.time_pe().get(tau)?;
-        let features = self.voxel_decoder.features(&spatial, &pe)?;
-        let init = self.voxel_decoder.gaussians(&features)?;
-        let voxels = refine_voxels(&self.cfg, keypoints);
+        let pe = self.time_pe.get(tau)?;
+        let features = decoder.features(&spatial, &pe)?;
+        let init = decoder.gaussians(&features)?;
+        // G^init only: no refinement (Table 3's "future depth from G^init" column).
+        let voxels = if self.cfg.depth == DepthSource::Total { refine_voxels(&self.cfg, keypoints) } else { Vec::new() };
         if voxels.is_empty() {
             return Ok(init);
         }
-        Tensor::cat(&[init, self.voxel_decoder.refined(&features, &voxels)?], 0)
+        Tensor::cat(&[init, decoder.refined(&features, &voxels)?], 0)
     }
 
     /// `L_track` (MSE over K x (H+1) points, squared distance per point as in Eq. 4, averaged
     /// over the batch) and `L_depth` (masked L1 over examples, cameras and steps, Eq. 9).
     pub fn losses(&self, prefix_out: &Tensor, layout: &GeoLayout, targets: &GeoTargets) -> Result<(Tensor, Tensor)> {
+        let dev = prefix_out.device();
+        let zero = Tensor::zeros((), DType::F32, dev)?;
         let pred = self.tracks(prefix_out, layout)?;
-        let sq = (&pred - &targets.tracks)?.sqr()?.sum(candle_core::D::Minus1)?; // [B, K, H+1]
-        let track = match &targets.track_valid {
-            None => sq.mean_all()?,
-            Some(valid) => {
-                let n = valid.sum_all()?.to_scalar::<f32>()? * sq.dim(1)? as f32;
-                (sq.broadcast_mul(&valid.unsqueeze(1)?)?.sum_all()? / n.max(1.0) as f64)?
+        let track = match &pred {
+            None => zero.clone(),
+            Some(pred) => {
+                let sq = (pred - &targets.tracks)?.sqr()?.sum(candle_core::D::Minus1)?; // [B, K, H+1]
+                match &targets.track_valid {
+                    None => sq.mean_all()?,
+                    Some(valid) => {
+                        let n = valid.sum_all()?.to_scalar::<f32>()? * sq.dim(1)? as f32;
+                        (sq.broadcast_mul(&valid.unsqueeze(1)?)?.sum_all()? / n.max(1.0) as f64)?
+                    }
+                }
             }
         };
-        let dev = prefix_out.device();
+        if self.voxel_decoder.is_none() {
+            return Ok((track, zero));
+        }
         let ws = Workspace::of(&self.cfg);
-        let pred_host: Vec<Vec<Vec<f32>>> = if targets.depth.is_empty() {
-            Vec::new()
-        } else {
-            (0..pred.dim(0)?).map(|b| pred.get(b)?.to_vec3::<f32>().map(|k| k.into_iter().flatten().collect())).collect::<Result<_>>()?
+        // Predicted keypoints per example, `[K * (H+1)]` points (none without the track head).
+        let pred_host: Vec<Vec<Vec<f32>>> = match &pred {
+            Some(pred) if !targets.depth.is_empty() => (0..pred.dim(0)?).map(|b| pred.get(b)?.to_vec3::<f32>().map(|k| k.into_iter().flatten().collect())).collect::<Result<_>>()?,
+            _ => Vec::new(),
         };
-        let mut sum = Tensor::zeros((), DType::F32, dev)?;
+        let steps_per_kp = self.time_pe.dim(0)?;
+        let mut sum = zero;
         let mut count = 0f32;
         for (b, views) in targets.depth.iter().enumerate() {
             let mut taus: Vec<usize> = views.iter().map(|v| v.tau).collect();
@@ -156,13 +195,15 @@ impl GeoHeads {
             for tau in taus {
                 // Keypoints predicted for this step select the refined voxels (no gradient
                 // through the selection, which is discrete).
-                let steps_per_kp = pred.dim(2)?;
-                let kp: Vec<[f32; 3]> = (0..layout.keypoints)
-                    .map(|k| {
-                        let p = &pred_host[b][k * steps_per_kp + tau];
-                        [p[0], p[1], p[2]]
-                    })
-                    .collect();
+                let kp: Vec<[f32; 3]> = match pred_host.get(b) {
+                    Some(points) => (0..self.cfg.num_keypoints)
+                        .map(|k| {
+                            let p = &points[k * steps_per_kp + tau];
+                            [p[0], p[1], p[2]]
+                        })
+                        .collect(),
+                    None => Vec::new(),
+                };
                 let g = self.gaussians(prefix_out, layout, b, tau, &kp)?;
                 for view in views.iter().filter(|v| v.tau == tau) {
                     let mask = workspace_mask(&view.depth, &view.camera, &view.cam_to_world, &ws);

@@ -204,9 +204,10 @@ impl Pi0 {
             .ok_or_else(|| candle_core::Error::Msg("GeoPredict needs keypoint_history in its inputs".into()))?;
         let (hist, queries) = geo.blocks(history)?;
         let start = prefix.embs.dim(1)?;
-        prefix.push_block(&hist)?;
-        prefix.push_block(&queries)?;
-        prefix.geo = Some(GeoLayout { start, keypoints: geo.cfg.num_keypoints, spatial: geo.cfg.num_spatial_tokens() });
+        for block in [hist, queries].into_iter().flatten() {
+            prefix.push_block(&block)?;
+        }
+        prefix.geo = Some(GeoLayout::of(&geo.cfg, start));
         Ok(prefix)
     }
 
@@ -338,7 +339,7 @@ impl Pi0 {
     /// one small MLP); `None` for plain pi0.
     pub fn predicted_tracks(&self, st: &PrefixState) -> Result<Option<Tensor>> {
         match (&self.geo, &st.geo) {
-            (Some(geo), Some(layout)) => geo.tracks(&st.prefix_out, layout).map(Some),
+            (Some(geo), Some(layout)) => geo.tracks(&st.prefix_out, layout),
             _ => Ok(None),
         }
     }
@@ -475,7 +476,7 @@ mod tests {
                 assert_eq!(mask[i][j], want, "query {i} (block {}) key {j} (block {})", block[i], block[j]);
             }
         }
-        assert_eq!(prefix.geo, Some(GeoLayout { start: 7, keypoints: 2, spatial: 2 }));
+        assert_eq!(prefix.geo, Some(GeoLayout { start: 7, history: 2, future: 2, spatial: 2 }));
     }
 
     #[test]

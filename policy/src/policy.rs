@@ -223,6 +223,9 @@ impl Pi0Policy {
     /// keypoints are) rendered for every env camera.
     fn predicted_depth(&self, st: &crate::pi0::PrefixState, tracks: &[Vec<[f32; 3]>], cameras: &[crate::CameraGeometry]) -> Result<Vec<crate::PredictedDepth>> {
         let (Some(geo), Some(layout)) = (&self.model.geo, &st.geo) else { return Ok(Vec::new()) };
+        if geo.cfg.depth == crate::config::DepthSource::None {
+            return Ok(Vec::new());
+        }
         let now: Vec<[f32; 3]> = tracks.iter().map(|k| k[0]).collect();
         let params = geo.gaussians(&st.prefix_out, layout, 0, 0, &now)?.flatten_all()?.to_vec1::<f32>()?;
         let gaussians = crate::render_op::unpack(&params);

@@ -189,3 +189,53 @@ fn a_saved_checkpoint_loads_as_a_policy_with_the_in_memory_actions() {
     assert_ne!(untrained.infer(std::slice::from_ref(&obs)).unwrap()[0].actions, want[0].actions);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Paper Table 3's columns as configs: each builds, trains a step, and has exactly the
+/// tensors and losses of its parts.
+#[test]
+fn every_ablation_column_is_a_config_with_only_its_parts() {
+    let columns: [(&str, Option<serde_json::Value>); 5] = [
+        ("pi0", None),
+        ("+history", Some(serde_json::json!({"history": true, "future_tracks": false, "depth": "none"}))),
+        ("+future tracks", Some(serde_json::json!({"history": true, "future_tracks": true, "depth": "none"}))),
+        ("+depth (G^init)", Some(serde_json::json!({"history": true, "future_tracks": true, "depth": "init"}))),
+        ("+refinement (G^total)", Some(serde_json::json!({"history": true, "future_tracks": true, "depth": "total"}))),
+    ];
+    for (name, flags) in columns {
+        let mut json = config_json();
+        match &flags {
+            None => {
+                json.as_object_mut().unwrap().remove("geopredict");
+            }
+            Some(f) => {
+                let geo = json["geopredict"].as_object_mut().unwrap();
+                for (k, v) in f.as_object().unwrap() {
+                    geo.insert(k.clone(), v.clone());
+                }
+            }
+        }
+        let cfg: Config = serde_json::from_value(json).unwrap();
+        cfg.validate().unwrap();
+        let mut b = batch(&cfg);
+        if flags.is_none() {
+            b.geo = None;
+        }
+        let mut t = new_trainer(&cfg);
+        let names: Vec<String> = t.trainable.named_vars().into_iter().map(|(n, _)| n).collect();
+        let has = |part: &str| names.iter().any(|n| n.starts_with(&format!("geopredict.{part}")));
+        let on = |k: &str| flags.as_ref().is_some_and(|f| f[k] == true);
+        let depth = flags.as_ref().map_or("none", |f| f["depth"].as_str().unwrap());
+        assert_eq!(has("track_encoder"), on("history"), "{name}");
+        assert_eq!(has("future_track_queries") && has("track_decoder"), on("future_tracks"), "{name}");
+        assert_eq!(has("spatial_queries") && has("voxel_decoder"), depth != "none", "{name}");
+        let r = t.train_step(&b).unwrap();
+        assert!(r.action > 0.0, "{name}");
+        assert_eq!(r.track > 0.0, on("future_tracks"), "{name}: {r:?}");
+        assert_eq!(r.depth > 0.0, depth != "none", "{name}: {r:?}");
+    }
+    // Refinement needs predicted keypoints.
+    let mut json = config_json();
+    json["geopredict"]["future_tracks"] = false.into();
+    let cfg: Config = serde_json::from_value(json).unwrap();
+    assert!(cfg.validate().unwrap_err().to_string().contains("future_tracks"));
+}

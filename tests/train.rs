@@ -1,0 +1,143 @@
+//! `geopredict-eval train` end to end: a real recorded episode, a tiny GeoPredict config,
+//! resuming equal to an uninterrupted run (weights bit for bit, same losses), the checkpoint
+//! evaluated through the harness, and bad input refused with nothing overwritten.
+
+mod common;
+
+use common::{eval, eval_ok, records};
+use std::path::Path;
+
+const TINY: &str = r#"
+description = "tiny test config"
+seed = 3
+steps = 4
+batch_size = 4
+save_every = 2
+
+[data]
+protocol = "openpi"
+init_states = "all"
+depth_size = 16
+depth_steps = [0, 5]
+
+[optim]
+[optim.schedule]
+warmup_steps = 1
+peak_lr = 1e-3
+decay_steps = 4
+end_lr = 1e-4
+
+[model]
+action_dim = 8
+action_horizon = 10
+max_token_len = 20
+num_denoising_steps = 2
+image_keys = ["base_0_rgb", "left_wrist_0_rgb"]
+[model.vision]
+width = 32
+depth = 1
+num_heads = 2
+mlp_dim = 64
+patch_size = 8
+image_size = 16
+[model.paligemma_lm]
+width = 32
+depth = 1
+mlp_dim = 64
+num_heads = 2
+num_kv_heads = 1
+head_dim = 16
+vocab_size = 0
+[model.action_expert]
+width = 32
+depth = 1
+mlp_dim = 64
+num_heads = 2
+num_kv_heads = 1
+head_dim = 16
+[model.geopredict]
+history_len = 2
+track_hidden = 16
+workspace_min = [-0.8, -0.8, -0.05]
+voxel_size = 0.4
+decoder_dim = 8
+gaussians_per_voxel = 2
+refine_gaussians = 2
+"#;
+
+fn train(config: &Path, data: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["train", "--config", config.to_str().unwrap(), "--data", data.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    eval(&args)
+}
+
+/// losses.csv without the columns that measure time.
+fn losses(dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("losses.csv")).unwrap();
+    text.lines().map(|l| l.split(',').take(7).collect::<Vec<_>>().join(",")).collect()
+}
+
+#[test]
+fn trains_resumes_bit_for_bit_and_the_checkpoint_evaluates() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    eval_ok(&["record", "--suite", "libero-object", "--tasks", "0", "--episodes", "1", "--image-size", "64", "--rerun", "off", "--out", data.to_str().unwrap()]);
+    let config = tmp.path().join("tiny.toml");
+    std::fs::write(&config, TINY).unwrap();
+
+    // Interrupted after 2 steps, then resumed to the config's 4 ...
+    let resumed = tmp.path().join("resumed");
+    let out = train(&config, &data, &resumed, &["--steps", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let first: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(resumed.join("train.json")).unwrap()).unwrap();
+    assert_eq!(first["step"], 2);
+    let out = train(&config, &data, &resumed, &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // ... equals 4 steps in one go.
+    let straight = tmp.path().join("straight");
+    let out = train(&config, &data, &straight, &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let read = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    assert!(read(&resumed, "model.safetensors") == read(&straight, "model.safetensors"), "resumed weights differ from the uninterrupted run");
+    assert!(read(&resumed, "train_state.safetensors") == read(&straight, "train_state.safetensors"), "optimiser state differs");
+    let l = losses(&straight);
+    assert_eq!(l.len(), 5, "header + 4 steps: {l:?}");
+    assert_eq!(losses(&resumed), l);
+    // Every loss is live: action, track and depth (the recorded depth is in the workspace).
+    let row: Vec<f32> = l[1].split(',').map(|x| x.parse().unwrap()).collect();
+    assert!(row[3] > 0.0 && row[4] > 0.0 && row[5] > 0.0, "{l:?}");
+    for f in ["config.json", "norm_stats.json", "tokenizer.model", "train.toml", "model_card.md"] {
+        assert!(straight.join(f).exists(), "{f}");
+    }
+    assert_eq!(&read(&straight, "losses.png")[..8], b"\x89PNG\r\n\x1a\n");
+    let ns: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(straight.join("norm_stats.json")).unwrap()).unwrap();
+    assert_eq!(ns["norm_stats"]["actions"]["mean"].as_array().unwrap().len(), 7);
+
+    // The checkpoint is a policy the harness evaluates.
+    let run = tmp.path().join("run");
+    eval_ok(&[
+        "--suite", "libero-object", "--tasks", "0", "--trials", "1", "--max-steps", "10", "--rerun", "off",
+        "--policy", "geopredict", "--checkpoint", straight.to_str().unwrap(), "--out", run.to_str().unwrap(),
+    ]);
+    let rec = &records(&run)[0];
+    assert_eq!(rec["policy"].as_str().unwrap().split(':').next(), Some("geopredict"), "{rec}");
+    assert_eq!(rec["steps"], 10);
+
+    // Bad input: another config into a checkpoint, a folder that is not one, a broken config.
+    let before = read(&straight, "model.safetensors");
+    let other = tmp.path().join("other.toml");
+    std::fs::write(&other, TINY.replace("seed = 3", "seed = 4")).unwrap();
+    let out = train(&other, &data, &straight, &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("another config"), "{err}");
+    assert_eq!(read(&straight, "model.safetensors"), before, "the refused run changed the checkpoint");
+    let out = train(&config, &data, &data, &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("not a training checkpoint"), "{err}");
+    assert!(!data.join("model.safetensors").exists());
+    std::fs::write(&other, "seed = \"x\"").unwrap();
+    let out = train(&other, &data, &tmp.path().join("new"), &[]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("not a valid training config") && err.lines().count() == 1, "{err}");
+    assert!(!tmp.path().join("new").exists());
+}
