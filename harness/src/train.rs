@@ -24,7 +24,8 @@ use geopredict_policy::geopredict::{DepthTarget, GeoTargets};
 use geopredict_policy::preprocess::{resize_to_model, NormStats};
 use geopredict_policy::rasterizer::Camera;
 use geopredict_policy::render_op::world_to_cam;
-use geopredict_policy::tokenizer::{vocabulary_model, Tokenizer};
+use geopredict_policy::checkpoint::{safetensors_files, Weights};
+use geopredict_policy::tokenizer::{vocabulary_model, Tokenizer, TOKENIZER_FILES};
 use geopredict_policy::train::trainer::{sample_time, OptimConfig, StepReport, TrainBatch, Trainer};
 use geopredict_policy::train::Trainable;
 use geopredict_policy::{model_inputs, PolicyImage, PolicyObservation};
@@ -65,9 +66,16 @@ pub struct TrainConfig {
     #[serde(default)]
     pub augment: AugmentConfig,
     pub optim: OptimConfig,
+    /// A checkpoint folder to start from (its weights and tokenizer; for example a pi0
+    /// checkpoint made GeoPredict by `policy init-geopredict`); relative to the config file.
+    /// Without it training starts from seeded random weights and a tokenizer built from the
+    /// data's instructions.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
     /// The model, in config.json's format (written there); `paligemma_lm.vocab_size = 0`
-    /// takes the vocabulary of the tokenizer built from the data's instructions.
-    pub model: toml::Table,
+    /// takes the vocabulary of the tokenizer. Absent: the `init` checkpoint's config.json.
+    #[serde(default)]
+    pub model: Option<toml::Table>,
 }
 
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -114,16 +122,67 @@ impl Default for AugmentConfig {
 }
 
 impl TrainConfig {
+    /// Reads a config; `base = "other.toml"` (relative to the file) starts from that config and
+    /// overrides it table by table, and `drop = ["model.geopredict"]` removes keys from it
+    /// (the ablation configs are small.toml with their parts turned off).
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read training config {}", path.display()))?;
-        let cfg: Self = toml::from_str(&text).with_context(|| format!("{} is not a valid training config", path.display()))?;
+        let table = Self::merged(path, 0)?;
+        let mut cfg: Self = table.try_into().with_context(|| format!("{} is not a valid training config", path.display()))?;
+        if let Some(init) = &cfg.init {
+            cfg.init = Some(path.parent().unwrap_or(Path::new(".")).join(init));
+        }
         ensure!(cfg.batch_size > 0 && cfg.steps > 0 && cfg.save_every > 0, "{}: batch_size, steps and save_every must be positive", path.display());
         Ok(cfg)
     }
 
+    fn merged(path: &Path, depth: usize) -> Result<toml::Table> {
+        ensure!(depth < 8, "{}: `base` nests too deep (a cycle?)", path.display());
+        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read training config {}", path.display()))?;
+        let mut table: toml::Table = toml::from_str(&text).with_context(|| format!("{} is not a valid training config", path.display()))?;
+        let drop = table.remove("drop");
+        let Some(base) = table.remove("base") else {
+            ensure!(drop.is_none(), "{}: `drop` needs a `base` config", path.display());
+            return Ok(table);
+        };
+        let base = base.as_str().with_context(|| format!("{}: base must be a file name", path.display()))?;
+        let mut merged = Self::merged(&path.parent().unwrap_or(Path::new(".")).join(base), depth + 1)?;
+        for key in drop.as_ref().and_then(|d| d.as_array()).into_iter().flatten() {
+            let key = key.as_str().with_context(|| format!("{}: drop lists dotted key names", path.display()))?;
+            let (parent, last) = match key.rsplit_once('.') {
+                Some((p, l)) => (Some(p), l),
+                None => (None, key),
+            };
+            let mut t = &mut merged;
+            for part in parent.into_iter().flat_map(|p| p.split('.')) {
+                t = t.get_mut(part).and_then(|v| v.as_table_mut()).with_context(|| format!("{}: drop {key}: no table {part}", path.display()))?;
+            }
+            ensure!(t.remove(last).is_some(), "{}: drop {key}: the base config has no such key", path.display());
+        }
+        fn overlay(dst: &mut toml::Table, src: toml::Table) {
+            for (k, v) in src {
+                match (dst.get_mut(&k), v) {
+                    (Some(toml::Value::Table(d)), toml::Value::Table(s)) => overlay(d, s),
+                    (_, v) => {
+                        dst.insert(k, v);
+                    }
+                }
+            }
+        }
+        overlay(&mut merged, table);
+        Ok(merged)
+    }
+
     /// The model config as config.json holds it, with the vocabulary filled in.
     pub fn model_json(&self, vocab_size: usize) -> Result<serde_json::Value> {
-        let mut json = serde_json::to_value(&self.model)?;
+        let mut json = match (&self.model, &self.init) {
+            (Some(m), _) => serde_json::to_value(m)?,
+            (None, Some(init)) => {
+                let path = init.join("config.json");
+                serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("cannot read {} (the config's init checkpoint)", path.display()))?)
+                    .with_context(|| format!("{} is not JSON", path.display()))?
+            }
+            (None, None) => bail!("the config has neither a [model] section nor an init checkpoint"),
+        };
         let lm = json.get_mut("paligemma_lm").and_then(|v| v.as_object_mut()).context("the config's [model.paligemma_lm] section is missing")?;
         if lm.get("vocab_size").and_then(|v| v.as_u64()).unwrap_or(0) == 0 {
             lm.insert("vocab_size".into(), vocab_size.into());
@@ -460,7 +519,7 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
     };
     let total_steps = args.steps.unwrap_or(cfg.steps);
     let dev = Device::Cpu;
-    let model_size: usize = cfg.model.get("vision").and_then(|v| v.get("image_size")).and_then(|v| v.as_integer()).context("the config's [model.vision] needs image_size")? as usize;
+    let model_size = cfg.model_json(1)?.get("vision").and_then(|v| v.get("image_size")).and_then(|v| v.as_u64()).context("the model config's vision section needs image_size")? as usize;
 
     eprintln!("train: loading {:?} (init states {})", args.data, cfg.data.init_states);
     let data = load_data(args, &cfg, &protocol, model_size)?;
@@ -473,12 +532,21 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
     let tok_path = out.join("tokenizer.model");
     let ns_path = out.join("norm_stats.json");
     if previous.is_none() {
-        let prompts: Vec<String> = data.episodes.iter().map(|e| e.prompt.clone()).collect();
-        std::fs::write(&tok_path, vocabulary_model(&prompts))?;
+        match &cfg.init {
+            Some(init) => {
+                let src = TOKENIZER_FILES.iter().map(|f| init.join(f)).find(|p| p.exists()).with_context(|| format!("the init checkpoint {} has no tokenizer ({TOKENIZER_FILES:?})", init.display()))?;
+                std::fs::copy(&src, &tok_path).with_context(|| format!("copying {}", src.display()))?;
+            }
+            None => {
+                let prompts: Vec<String> = data.episodes.iter().map(|e| e.prompt.clone()).collect();
+                std::fs::write(&tok_path, vocabulary_model(&prompts))?;
+            }
+        }
         let states: Vec<Vec<f32>> = data.episodes.iter().flat_map(|e| e.state.iter().cloned()).collect();
         let actions: Vec<Vec<f32>> = data.episodes.iter().flat_map(|e| e.actions.iter().map(|a| a.to_vec())).collect();
         NormStats::compute(&states, &actions)?.write(&ns_path)?;
-        std::fs::write(out.join("train.toml"), std::fs::read_to_string(&args.config)?)?;
+        // The config as trained (with any `base` merged in).
+        std::fs::write(out.join("train.toml"), toml::to_string(&cfg)?)?;
     }
     let tokenizer = Tokenizer::from_file(&tok_path)?;
     let norm = NormStats::from_file(&ns_path)?;
@@ -488,7 +556,13 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
 
     let mut trainer = match &previous {
         Some(_) => Trainer::resume(out, &model_cfg, cfg.optim, &dev)?,
-        None => Trainer::new(Trainable::new(&model_cfg, Default::default(), cfg.seed, &dev)?, cfg.optim)?,
+        None => {
+            let weights = match &cfg.init {
+                Some(init) => Weights::load(&safetensors_files(init)?, &dev)?,
+                None => Default::default(),
+            };
+            Trainer::new(Trainable::new(&model_cfg, weights, cfg.seed, &dev)?, cfg.optim)?
+        }
     };
     let start = trainer.step();
     eprintln!(
@@ -668,4 +742,93 @@ fn write_model_card(out: &Path, cfg: &TrainConfig, r: &TrainRecord, m: &Config, 
     );
     std::fs::write(out.join("model_card.md"), card)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tasks_train(name: &str) -> PathBuf {
+        geopredict_envs::pyenv::project_root().join("tasks/train").join(name)
+    }
+
+    #[test]
+    fn shipped_configs_load_and_the_ablations_are_table_3s_columns() {
+        let small = TrainConfig::load(&tasks_train("small.toml")).unwrap();
+        let m: Config = serde_json::from_value(small.model_json(300).unwrap()).unwrap();
+        m.validate().unwrap();
+        assert_eq!(m.paligemma_lm.vocab_size, 300);
+        // (history, future tracks, depth) per column; None: pi0.
+        let columns = [
+            ("pi0", None),
+            ("history", Some((true, false, DepthSource::None))),
+            ("future", Some((true, true, DepthSource::None))),
+            ("depth_only", Some((false, false, DepthSource::Init))),
+            ("tracks_depth", Some((true, true, DepthSource::Init))),
+            ("full", Some((true, true, DepthSource::Total))),
+        ];
+        for (name, want) in columns {
+            let cfg = TrainConfig::load(&tasks_train(&format!("ablation/{name}.toml"))).unwrap();
+            // The same budget and data as the small config; only the model differs.
+            assert_eq!((cfg.steps, cfg.batch_size, cfg.seed, &cfg.data.init_states, cfg.optim), (small.steps, small.batch_size, small.seed, &small.data.init_states, small.optim), "{name}");
+            let m: Config = serde_json::from_value(cfg.model_json(300).unwrap()).unwrap();
+            m.validate().unwrap();
+            assert_eq!(m.vision, serde_json::from_value::<Config>(small.model_json(300).unwrap()).unwrap().vision);
+            assert_eq!(m.geopredict.as_ref().map(|g| (g.history, g.future_tracks, g.depth)), want, "{name}");
+        }
+        // The paper's config starts from an init checkpoint (its model section is that one's).
+        let paper = TrainConfig::load(&tasks_train("paper.toml")).unwrap();
+        assert_eq!((paper.steps, paper.batch_size, paper.optim.schedule.peak_lr, paper.data.depth_steps.len()), (40_000, 32, 2.5e-5, 51));
+        assert!(paper.model.is_none() && paper.init.as_ref().unwrap().starts_with(tasks_train("")));
+        assert!(paper.model_json(0).unwrap_err().to_string().contains("init checkpoint"));
+        // A drop of a key the base lacks is an error, not a silent no-op.
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("bad.toml");
+        std::fs::write(&bad, format!("base = {:?}\ndrop = [\"model.nothing\"]\n", tasks_train("small.toml").display().to_string())).unwrap();
+        assert!(TrainConfig::load(&bad).unwrap_err().to_string().contains("no such key"));
+    }
+
+    #[test]
+    fn sample_order_is_a_seeded_permutation_per_epoch() {
+        let mut cache = None;
+        let n = 10;
+        let epoch0: Vec<usize> = (0..10).map(|g| sample_at(5, n, g, &mut cache)).collect();
+        let epoch1: Vec<usize> = (10..20).map(|g| sample_at(5, n, g, &mut cache)).collect();
+        let mut sorted = epoch0.clone();
+        sorted.sort();
+        assert_eq!(sorted, (0..10).collect::<Vec<_>>());
+        assert_ne!(epoch0, epoch1);
+        // The same sample number gives the same sample, whatever came before.
+        let mut fresh = None;
+        assert_eq!(sample_at(5, n, 13, &mut fresh), epoch1[3]);
+        assert_ne!((0..10).map(|g| sample_at(6, n, g, &mut None)).collect::<Vec<_>>(), epoch0);
+    }
+
+    #[test]
+    fn depth_targets_keep_the_camera_geometry() {
+        // A 128 px camera sampled to 32: pixel (r, c) reads input (4r + 2, 4c + 2).
+        let k = [[154.5, 0.0, 64.0], [0.0, 154.5, 64.0], [0.0, 0.0, 1.0]];
+        let (cam, fy, fx) = depth_camera(k, 128, 128, 32).unwrap();
+        assert_eq!((fy, fx), (4, 4));
+        for r in [0usize, 7, 31] {
+            // The input pixel's ray equals the output pixel's ray.
+            let u_in = (4 * r + 2) as f64;
+            let ray_in = (u_in - k[0][2]) / k[0][0];
+            let ray_out = (r as f64 - cam.intrinsics[0][2] as f64) / cam.intrinsics[0][0] as f64;
+            assert!((ray_in - ray_out).abs() < 1e-6, "{ray_in} vs {ray_out}");
+        }
+        assert!(depth_camera(k, 128, 128, 48).is_err());
+    }
+
+    #[test]
+    fn augmentation_is_seeded_and_identity_when_off() {
+        let img: Vec<u8> = (0..8 * 8 * 3).map(|i| (i * 5 % 256) as u8).collect();
+        let off = AugmentConfig { crop_scale: 1.0, brightness: 0.0, contrast: 0.0, saturation: 0.0 };
+        assert_eq!(augment(&img, 8, true, &off, &mut rng_for(0, 0, 2)), img);
+        let on = AugmentConfig::default();
+        let a = augment(&img, 8, true, &on, &mut rng_for(0, 7, 2));
+        assert_eq!(a, augment(&img, 8, true, &on, &mut rng_for(0, 7, 2)));
+        assert_ne!(a, img);
+        assert_ne!(a, augment(&img, 8, true, &on, &mut rng_for(0, 8, 2)));
+    }
 }

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Paper Table 3 at small scale: trains each column's config (tasks/train/ablation/*.toml, the
+# same data, seed and budget as tasks/train/small.toml) on a recorded dataset, evaluates each on
+# the held-out init states, and writes results/ablation/table.md (success with Wilson 95 %
+# intervals beside the paper's RoboCasa numbers). Every step resumes when rerun.
+#
+#   scripts/ablation.sh DATA [TASKS] [FIRST_TRIAL] [TRIALS]
+#   scripts/ablation.sh results/datasets/libero-object-t0 0 40 10
+#
+# Cost here (2-core CPU): ~75 min of training per column at the small config's 2000 steps,
+# ~10 min of evaluation per column for 10 episodes.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+data=${1:?usage: scripts/ablation.sh DATA [TASKS] [FIRST_TRIAL] [TRIALS]}
+tasks=${2:-0}
+first=${3:-40}
+trials=${4:-10}
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/geopredict-eval/target}"
+cargo build --release --quiet -p geopredict-harness -j "${CARGO_BUILD_JOBS:-2}"
+bin="$CARGO_TARGET_DIR/release/geopredict-eval"
+out=results/ablation
+mkdir -p "$out"
+for column in pi0 history future depth_only tracks_depth full; do
+    "$bin" train --config "tasks/train/ablation/$column.toml" --data "$data" --out "$out/$column/checkpoint"
+    policy=geopredict
+    [ "$column" = pi0 ] && policy=pi0
+    "$bin" --suite libero-object --tasks "$tasks" --first-trial "$first" --trials "$trials" --rerun off \
+        --policy "$policy" --checkpoint "$out/$column/checkpoint" --out "$out/$column/eval"
+done
+"$bin" setup --stack reference >/dev/null
+.venv/reference/bin/python envs/python/tools/ablation_table.py "$out" > "$out/table.md"
+cat "$out/table.md"
