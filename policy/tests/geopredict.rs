@@ -4,8 +4,11 @@
 //! through the rasterizer, voxel decoder, LM, SigLIP and expert); one AdamW step at the
 //! paper's learning rate lowers L_total.
 
-use candle_core::{Device, Shape, Tensor};
+mod common;
+
+use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use common::randn;
 use geopredict_policy::checkpoint::{safetensors_files, Weights};
 use geopredict_policy::config::{Config, GeoConfig};
 use geopredict_policy::geopredict::{DepthTarget, GeoTargets};
@@ -14,17 +17,6 @@ use geopredict_policy::rasterizer::Camera;
 use geopredict_policy::render_op::world_to_cam;
 use geopredict_policy::train::Trainable;
 use std::path::PathBuf;
-
-/// N(0, std²) values from a seeded generator, so the batch is the same on every run.
-fn randn(seed: u64, shape: impl Into<Shape>, std: f32) -> Tensor {
-    use rand::SeedableRng;
-    use rand_distr::{Distribution, Normal};
-    let shape = shape.into();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let normal = Normal::new(0.0f32, std).unwrap();
-    let v: Vec<f32> = (0..shape.elem_count()).map(|_| normal.sample(&mut rng)).collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
 
 fn golden_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/golden/pi0_tiny")

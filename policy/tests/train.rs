@@ -3,8 +3,11 @@
 //! uninterrupted run; a saved checkpoint loads as a policy that returns exactly the actions
 //! of the in-memory model.
 
-use candle_core::{DType, Device, Shape, Tensor};
+mod common;
+
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
+use common::randn;
 use geopredict_policy::config::Config;
 use geopredict_policy::geopredict::{DepthTarget, GeoTargets};
 use geopredict_policy::pi0::{Pi0, Pi0Inputs};
@@ -16,16 +19,6 @@ use geopredict_policy::train::schedule::Schedule;
 use geopredict_policy::train::trainer::{OptimConfig, TrainBatch, Trainer};
 use geopredict_policy::train::Trainable;
 use geopredict_policy::{Pi0Policy, Policy, PolicyImage, PolicyObservation};
-
-fn randn(seed: u64, shape: impl Into<Shape>, std: f32) -> Tensor {
-    use rand::SeedableRng;
-    use rand_distr::{Distribution, Normal};
-    let shape = shape.into();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let normal = Normal::new(0.0f32, std).unwrap();
-    let v: Vec<f32> = (0..shape.elem_count()).map(|_| normal.sample(&mut rng)).collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
 
 const VOCAB: usize = 300;
 
