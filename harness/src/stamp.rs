@@ -1,19 +1,12 @@
 //! What every result is stamped with besides the protocol: git revision and UTC time.
 
-use std::process::Command;
 use std::time::{SystemTime, UNIX_EPOCH};
 
 /// `git rev-parse --short=12 HEAD` of the checkout the binary was built from, with `-dirty`
-/// when it has uncommitted changes; `unknown` outside a git checkout.
+/// when it had uncommitted changes; `unknown` outside a git checkout. Embedded at build time
+/// (`build.rs`), so a result names the code that produced it.
 pub fn git_revision() -> String {
-    let root = geopredict_envs::pyenv::project_root();
-    let git = |args: &[&str]| {
-        Command::new("git").arg("-C").arg(&root).args(args).output().ok().filter(|o| o.status.success())
-    };
-    let Some(rev) = git(&["rev-parse", "--short=12", "HEAD"]) else { return "unknown".into() };
-    let rev = String::from_utf8_lossy(&rev.stdout).trim().to_string();
-    let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|o| !o.stdout.is_empty());
-    if dirty { format!("{rev}-dirty") } else { rev }
+    env!("GEOPREDICT_GIT_REVISION").to_string()
 }
 
 pub fn unix_now() -> u64 {
@@ -39,6 +32,18 @@ pub fn utc_iso(secs: u64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_embedded_revision_is_the_commit_built_from() {
+        let rev = git_revision();
+        let out = std::process::Command::new("git").arg("-C").arg(env!("CARGO_MANIFEST_DIR")).args(["rev-parse", "--short=12", "HEAD"]).output().unwrap();
+        if !out.status.success() {
+            assert_eq!(rev, "unknown");
+            return;
+        }
+        let head = String::from_utf8_lossy(&out.stdout).trim().to_string();
+        assert!(rev == head || rev == format!("{head}-dirty"), "embedded {rev}, checkout at {head}");
+    }
 
     #[test]
     fn utc_iso_known_instants() {
