@@ -90,9 +90,9 @@ pub fn pad_to(x: &[f32], dim: usize) -> Vec<f32> {
     v
 }
 
-/// Resize-with-pad to `size x size` (aspect ratio kept, centred, pad value -1 after scaling),
-/// bilinear (half-pixel centres), and `u8/255*2-1`. Returns HxWx3 f32. An image that already
-/// has the target size is only rescaled, as in openpi.
+/// Resize-with-pad to `size x size` (aspect ratio kept, centred, pad value -1 after scaling)
+/// with [`resize_to_model`]'s filter, and `u8/255*2-1`. Returns HxWx3 f32. An image that
+/// already has the target size is only rescaled, as in openpi.
 pub fn image_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> Vec<f32> {
     let to_f = |b: u8| b as f32 / 255.0 * 2.0 - 1.0;
     if height == size && width == size {
@@ -101,9 +101,12 @@ pub fn image_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> V
     resize_to_model(rgb, height, width, size).into_iter().map(to_f).collect()
 }
 
-/// The u8 image [`image_to_model`] scales: the resize rounds every value to a whole byte
-/// and pads with 0 (-1 after scaling), so `image_to_model(resize_to_model(x), size)` equals
-/// `image_to_model(x)` exactly. Training stores images at the model's size through this.
+/// openpi's model-side `image_tools.resize_with_pad` on a u8 image: `jax.image.resize` with
+/// method "linear" and JAX's default `antialias=True` (a triangle kernel widened by the
+/// downscale factor, so shrinking 224 to 48 averages every input pixel instead of sampling
+/// four), rounded and clipped to u8, pasted centred on zeros (-1 after scaling). Because it
+/// rounds to whole bytes, `image_to_model(resize_to_model(x), size)` equals `image_to_model(x)`
+/// exactly, and training stores images at the model's size through this.
 pub fn resize_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> Vec<u8> {
     if height == size && width == size {
         return rgb.to_vec();
@@ -111,24 +114,48 @@ pub fn resize_to_model(rgb: &[u8], height: usize, width: usize, size: usize) -> 
     let ratio = (width as f64 / size as f64).max(height as f64 / size as f64);
     let (rh, rw) = (((height as f64 / ratio) as usize).max(1), ((width as f64 / ratio) as usize).max(1));
     let (top, left) = ((size - rh) / 2, (size - rw) / 2);
+    // Separable, in f32 like JAX: rows first, then columns, one rounding at the end (half to
+    // even, as jnp.round).
+    let (wy, wx) = (linear_weights(height, rh), linear_weights(width, rw));
+    let mut rows = vec![0f32; rh * width * 3];
+    for (y, (y0, k)) in wy.iter().enumerate() {
+        for (i, kv) in k.iter().enumerate() {
+            let src = &rgb[(y0 + i) * width * 3..(y0 + i + 1) * width * 3];
+            for (d, &s) in rows[y * width * 3..(y + 1) * width * 3].iter_mut().zip(src) {
+                *d += kv * s as f32;
+            }
+        }
+    }
     let mut out = vec![0u8; size * size * 3];
-    let px = |y: usize, x: usize, c: usize| rgb[(y * width + x) * 3 + c] as f32;
     for y in 0..rh {
-        let sy = ((y as f64 + 0.5) * height as f64 / rh as f64 - 0.5).clamp(0.0, (height - 1) as f64);
-        let (y0, fy) = (sy.floor() as usize, (sy - sy.floor()) as f32);
-        let y1 = (y0 + 1).min(height - 1);
-        for x in 0..rw {
-            let sx = ((x as f64 + 0.5) * width as f64 / rw as f64 - 0.5).clamp(0.0, (width - 1) as f64);
-            let (x0, fx) = (sx.floor() as usize, (sx - sx.floor()) as f32);
-            let x1 = (x0 + 1).min(width - 1);
+        for (x, (x0, k)) in wx.iter().enumerate() {
             for c in 0..3 {
-                let top_v = px(y0, x0, c) * (1.0 - fx) + px(y0, x1, c) * fx;
-                let bot_v = px(y1, x0, c) * (1.0 - fx) + px(y1, x1, c) * fx;
-                out[((top + y) * size + left + x) * 3 + c] = (top_v * (1.0 - fy) + bot_v * fy).round().clamp(0.0, 255.0) as u8;
+                let v: f32 = k.iter().enumerate().map(|(i, kv)| kv * rows[(y * width + x0 + i) * 3 + c]).sum();
+                out[((top + y) * size + left + x) * 3 + c] = v.round_ties_even().clamp(0.0, 255.0) as u8;
             }
         }
     }
     out
+}
+
+/// `jax.image.scale_and_translate`'s weights along one axis for the triangle kernel with
+/// antialiasing: output `j` samples input coordinate `(j + 0.5) * in/out - 0.5`, the kernel's
+/// radius is `max(in/out, 1)` input pixels, and each output's weights are normalised to sum
+/// to 1. Returned sparse: the first input index and the weights from there.
+fn linear_weights(input: usize, output: usize) -> Vec<(usize, Vec<f32>)> {
+    let inv_scale = input as f32 / output as f32;
+    let radius = inv_scale.max(1.0);
+    (0..output)
+        .map(|j| {
+            let centre = (j as f32 + 0.5) * inv_scale - 0.5;
+            let first = (centre - radius).ceil().max(0.0) as usize;
+            let last = ((centre + radius).floor() as usize).min(input - 1);
+            let mut k: Vec<f32> = (first..=last).map(|i| (1.0 - (centre - i as f32).abs() / radius).max(0.0)).collect();
+            let sum: f32 = k.iter().sum();
+            k.iter_mut().for_each(|v| *v /= sum);
+            (first, k)
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -160,6 +187,44 @@ mod tests {
         assert_eq!(image_to_model(&resize_to_model(&rgb, 5, 7, 4), 4, 4, 4), image_to_model(&rgb, 5, 7, 4));
         let same = image_to_model(&[0, 255, 51], 1, 1, 1);
         assert_eq!(same, vec![-1.0, 1.0, 51.0 / 255.0 * 2.0 - 1.0]);
+    }
+
+    #[test]
+    fn model_resize_is_jax_linear_with_antialiasing() {
+        // One row 0,255,0,255 shrunk to 2 (by hand from jax.image.scale_and_translate): output 0
+        // samples x = 0.5 with radius 2, weights .75,.75,.25 over pixels 0..2, normalised.
+        let row: Vec<u8> = [0u8, 255, 0, 255].iter().flat_map(|&v| [v, v, v]).collect();
+        let out = resize_to_model(&row, 1, 4, 2);
+        assert_eq!(&out[..6], &[109, 109, 109, 146, 146, 146]); // 191.25/1.75, 255/1.75
+        assert_eq!(&out[6..], &[0; 6]); // the padding row
+        // A 1-pixel checkerboard shrunk 4x averages to grey instead of aliasing to 0 or 255.
+        let board: Vec<u8> = (0..16 * 16).flat_map(|i| { let v = if (i / 16 + i % 16) % 2 == 0 { 0 } else { 255 }; [v, v, v] }).collect();
+        let small = resize_to_model(&board, 16, 16, 4);
+        assert!(small.iter().all(|&v| (120..=135).contains(&v)), "{small:?}");
+        // Flat images stay flat; upscaling is plain bilinear (radius 1): 1x2 becomes rows 1-2 of 4.
+        assert!(resize_to_model(&vec![77u8; 10 * 10 * 3], 10, 10, 3).iter().all(|&v| v == 77));
+        let up = resize_to_model(&[0, 0, 0, 200, 200, 200], 1, 2, 4);
+        assert_eq!(&up[12..24], &[0, 0, 0, 50, 50, 50, 150, 150, 150, 200, 200, 200]);
+    }
+
+    #[test]
+    fn model_resize_matches_jax_image_resize() {
+        // policy/tests/fixtures/jax_resize.bin: openpi's resize-with-pad through
+        // jax.image.resize(method="linear") 0.10.2, rounded to u8, on these formula images.
+        let jax = include_bytes!("../tests/fixtures/jax_resize.bin");
+        let image = |h: usize, w: usize| -> Vec<u8> {
+            (0..h * w * 3).map(|n| { let (i, j, c) = (n / (w * 3), n / 3 % w, n % 3); ((i * 37 + j * 11 + c * 101).pow(2) % 256) as u8 }).collect()
+        };
+        let mut at = 0;
+        for (h, w, size) in [(224, 224, 48), (37, 53, 16), (10, 12, 31)] {
+            let ours = resize_to_model(&image(h, w), h, w, size);
+            let theirs = &jax[at..at + size * size * 3];
+            at += size * size * 3;
+            let off: Vec<i32> = ours.iter().zip(theirs).map(|(&a, &b)| a as i32 - b as i32).filter(|d| *d != 0).collect();
+            // f32 sums in another order may round a value sitting on .5 the other way.
+            assert!(off.iter().all(|d| d.abs() == 1) && off.len() * 1000 < ours.len(), "{h}x{w}->{size}: {} of {} differ: {off:?}", off.len(), ours.len());
+        }
+        assert_eq!(at, jax.len());
     }
 
     #[test]
