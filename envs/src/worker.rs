@@ -22,6 +22,7 @@ use crate::pyenv::PythonEnv;
 
 /// Runs the worker until `Shutdown` or the end of stdin. Call on the process's main thread.
 pub fn run(python: &PythonEnv) -> Result<()> {
+    die_with_parent()?;
     let mut out = BufWriter::new(take_protocol_stdout()?);
     // Read once at interpreter start, so they must be set before pyo3 initialises Python.
     // SAFETY: no other thread exists yet in this process.
@@ -137,6 +138,22 @@ fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
         }
     }
     Ok(Stepped { steps_run, done, obs: e.observe()?, intermediate, expert })
+}
+
+/// The kernel kills this worker when the orchestrator dies, even by SIGKILL (a closed stdin
+/// would only be seen at the next read, after a step that may never end): no orphaned envs.
+fn die_with_parent() -> Result<()> {
+    // SAFETY: prctl/getppid have no memory effects.
+    unsafe {
+        if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+            return Err(io::Error::last_os_error()).context("prctl(PR_SET_PDEATHSIG)");
+        }
+        // The parent may have died before the prctl: then we were re-parented already.
+        if libc::getppid() == 1 {
+            bail!("the orchestrator exited before this worker started");
+        }
+    }
+    Ok(())
 }
 
 /// Duplicates fd 1 for the protocol and points fd 1 at stderr.

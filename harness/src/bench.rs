@@ -158,6 +158,9 @@ fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> R
         video: crate::recording::KeepRecordings::Off,
         predicted_depth: false,
         out: Some(PathBuf::from(out)),
+        worker_timeout: None,
+        max_retries: 0,
+        recycle_after: 0,
     };
     let spec = run_args.lower()?;
     let eval = crate::run::evaluate(&spec, Arc::new(AtomicBool::new(false)), false)?;

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use geopredict_envs::pyenv::Stack;
 
-use crate::orchestrator::ExpertSettings;
+use crate::orchestrator::{ExpertSettings, FaultPolicy};
 use crate::protocol::{resolve_suites, Protocol, Suite};
 use crate::recording::KeepRecordings;
 
@@ -160,6 +160,18 @@ pub struct RunArgs {
     /// folder of the same protocol and policy is resumed.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Seconds a worker may take to answer any one request before it is killed as hung and its
+    /// episode rerun in a fresh worker (default: 300 s to start, 600 s to build an env and
+    /// reset, 120 s per step request).
+    #[arg(long, value_name = "SECONDS")]
+    pub worker_timeout: Option<u64>,
+    /// Reruns of an episode whose worker crashed, hung or raised, each in a fresh worker,
+    /// before it is recorded as an infra failure.
+    #[arg(long, default_value_t = crate::orchestrator::FaultPolicy::default().max_retries)]
+    pub max_retries: u32,
+    /// Replace each worker with a fresh process after this many episodes (0: never).
+    #[arg(long, default_value_t = 0)]
+    pub recycle_after: usize,
 }
 
 #[derive(Debug, Args)]
@@ -242,6 +254,8 @@ pub struct RunSpec {
     pub expert: Option<ExpertSettings>,
     /// `geopredict-eval record`: keep a dataset of the successful episodes in `out`.
     pub record: bool,
+    /// Worker deadlines, retries and recycling (they never change results, only robustness).
+    pub faults: FaultPolicy,
 }
 
 pub const POLICIES: [&str; 5] = ["zero", "zero-predicting", "expert", "pi0", "geopredict"];
@@ -282,6 +296,13 @@ impl RunArgs {
         }
         if self.workers == 0 {
             bail!("--workers must be at least 1");
+        }
+        let mut faults = FaultPolicy { max_retries: self.max_retries, recycle_after: self.recycle_after, ..FaultPolicy::default() };
+        if let Some(secs) = self.worker_timeout {
+            if secs == 0 {
+                bail!("--worker-timeout must be at least 1 second");
+            }
+            faults = faults.with_timeout(std::time::Duration::from_secs(secs));
         }
         let policy = self.policy.clone().unwrap_or_else(|| "zero".into());
         if !POLICIES.contains(&policy.as_str()) {
@@ -341,6 +362,7 @@ impl RunArgs {
             out,
             expert,
             record: false,
+            faults,
         })
     }
 }

@@ -74,7 +74,7 @@ pub fn run(args: &ImportArgs) -> Result<DatasetInfo> {
         }
         let mut jobs = Vec::new();
         for file in &files {
-            pool.send(0, &ToWorker::IdentifyDemos { benchmark: suite.benchmark.clone(), file: file.clone() })?;
+            pool.send(0, &ToWorker::IdentifyDemos { benchmark: suite.benchmark.clone(), file: file.clone() });
             match answer(&pool, &format!("reading {}", file.display()))? {
                 FromWorker::DemoFile { task_index, demos } => jobs.extend((0..demos.len()).map(|d| (file.clone(), task_index, d, demos[d].clone()))),
                 other => bail!("unexpected answer {other:?}"),
@@ -97,7 +97,7 @@ pub fn run(args: &ImportArgs) -> Result<DatasetInfo> {
                 fast_render: protocol.fast_render,
                 init_states_file: None,
             };
-            pool.send(0, &ToWorker::Replay(ReplayRequest { env, file: file.clone(), demo_index }))?;
+            pool.send(0, &ToWorker::Replay(ReplayRequest { env, file: file.clone(), demo_index }));
             let FromWorker::Replayed(r) = answer(&pool, &format!("replaying {} {demo}", file.display()))? else {
                 bail!("unexpected answer to a replay")
             };

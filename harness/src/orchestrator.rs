@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use geopredict_envs::messages::{
     EnvSpec, ExpertSpec, FromWorker, Observation, ResetRequest, StepActions, StepRequest, TaskInfo, ToWorker, WORKER_PROTOCOL_VERSION,
 };
@@ -25,8 +25,59 @@ use crate::records::{EpisodeRecord, FailureKind, RunDir};
 use crate::transform::policy_observation;
 use crate::workers::{Event, WorkerPool};
 
-/// A worker failure is retried this many times before the episode is recorded as `infra`.
-pub const MAX_INFRA_RETRIES: u32 = 2;
+/// How a run meets worker faults. None of it changes a result: a retried episode starts from
+/// scratch in a fresh process, so its record is as if it ran once.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaultPolicy {
+    /// From spawn to the worker's hello (Python and robosuite imports).
+    pub hello_timeout: Duration,
+    /// One reset: env build when the task changes (~10 s), init state, wait steps.
+    pub reset_timeout: Duration,
+    /// One step request (`replan_steps` sim steps and their observations).
+    pub step_timeout: Duration,
+    /// Reruns, each in a fresh worker, before an episode is recorded as infra.
+    pub max_retries: u32,
+    /// Replace a worker after this many episodes (0: never).
+    pub recycle_after: usize,
+}
+
+impl Default for FaultPolicy {
+    fn default() -> Self {
+        let s = Duration::from_secs;
+        FaultPolicy { hello_timeout: s(300), reset_timeout: s(600), step_timeout: s(120), max_retries: 2, recycle_after: 0 }
+    }
+}
+
+impl FaultPolicy {
+    /// One deadline for every request (`--worker-timeout`).
+    pub fn with_timeout(self, t: Duration) -> Self {
+        FaultPolicy { hello_timeout: t, reset_timeout: t, step_timeout: t, ..self }
+    }
+}
+
+/// A worker that dies this many times in a row before its hello cannot start at all (a broken
+/// venv, no EGL): the run stops rather than respawn it forever.
+const MAX_START_FAILURES: u32 = 3;
+
+/// The run stops (records kept, non-zero exit) when its first `INFRA_STOP_FIRST` finished
+/// episodes all failed as infra, or when more than `INFRA_STOP_FRACTION` of at least
+/// `INFRA_STOP_MIN` did: a table of infra failures measures the setup, not the policy.
+const INFRA_STOP_FIRST: usize = 3;
+const INFRA_STOP_FRACTION: f64 = 0.25;
+const INFRA_STOP_MIN: usize = 20;
+
+/// Why the run should stop, given the episodes it finished so far (None: go on).
+pub fn infra_stop_reason(records: &[EpisodeRecord]) -> Option<String> {
+    let infra = records.iter().filter(|r| r.failure_kind == Some(FailureKind::Infra)).count();
+    let n = records.len();
+    if n == INFRA_STOP_FIRST && infra == n {
+        return Some(format!("the first {n} episodes all failed as infra"));
+    }
+    if n >= INFRA_STOP_MIN && infra as f64 > INFRA_STOP_FRACTION * n as f64 {
+        return Some(format!("{infra} of {n} episodes failed as infra (more than {:.0} %)", INFRA_STOP_FRACTION * 100.0));
+    }
+    None
+}
 
 /// One episode to run.
 #[derive(Debug, Clone, PartialEq)]
@@ -122,6 +173,33 @@ enum Slot {
     NeedsActions(Box<Running>, Box<Observation>),
 }
 
+/// The orchestrator's view of one worker slot.
+struct WorkerState {
+    slot: Slot,
+    /// The env the worker has built (it prefers episodes of that task).
+    env: Option<EnvSpec>,
+    /// When the request it is answering must be answered by, and what it was.
+    deadline: Option<(Instant, &'static str, Duration)>,
+    /// Deaths before hello in a row.
+    start_failures: u32,
+    /// Episodes this process finished (for `recycle_after`).
+    episodes: usize,
+}
+
+impl WorkerState {
+    fn expect(&mut self, what: &'static str, within: Duration) {
+        self.deadline = Some((Instant::now() + within, what, within));
+    }
+}
+
+/// What one `run` call keeps besides the workers.
+struct Book<'r> {
+    run_dir: &'r mut RunDir,
+    bar: ProgressBar,
+    out: RunOutcome,
+    queue: VecDeque<(EpisodePlan, u32)>,
+}
+
 pub struct RunOutcome {
     pub new_records: Vec<EpisodeRecord>,
     pub interrupted: bool,
@@ -158,143 +236,197 @@ pub struct Orchestrator<'a> {
     /// `geopredict-eval record`: every step of every episode, successful ones kept.
     pub dataset: Option<&'a mut DatasetWriter>,
     pub next_rec_id: std::cell::Cell<u64>,
+    pub faults: FaultPolicy,
 }
 
 impl Orchestrator<'_> {
     /// Runs every planned episode not already in `run_dir`, appending records as they finish.
+    /// Worker faults (crash, hang past its deadline, Python exception, broken pipe, death
+    /// before hello) rerun the episode in a fresh worker; see [`FaultPolicy`].
     pub fn run(&mut self, plan: Vec<EpisodePlan>, run_dir: &mut RunDir) -> Result<RunOutcome> {
         let done = run_dir.done_keys();
         let total = plan.len();
-        let mut queue: VecDeque<(EpisodePlan, u32)> = plan
+        let queue: VecDeque<(EpisodePlan, u32)> = plan
             .into_iter()
             .filter(|p| !done.contains(&(p.env.benchmark.clone(), p.env.task_index, p.init_state_index)))
             .map(|p| (p, 0))
             .collect();
         let previous_successes = run_dir.previous.iter().filter(|r| r.success).count();
         let bar = self.progress_bar(total, total - queue.len(), previous_successes);
-        let mut out = RunOutcome { new_records: Vec::new(), interrupted: false, packages: Default::default() };
-        if queue.is_empty() {
-            bar.finish_and_clear();
-            return Ok(out);
+        let out = RunOutcome { new_records: Vec::new(), interrupted: false, packages: Default::default() };
+        let mut book = Book { run_dir, bar, out, queue };
+        if book.queue.is_empty() {
+            book.bar.finish_and_clear();
+            return Ok(book.out);
         }
-        let n_workers = self.workers.min(queue.len()).max(1);
-        let mut pool = WorkerPool::spawn(n_workers, self.python, &run_dir.dir.join("workers"))?;
-        let mut slots: Vec<Slot> = (0..n_workers).map(|_| Slot::Starting).collect();
-        let mut last_env: Vec<Option<EnvSpec>> = vec![None; n_workers];
-        let result = (|| -> Result<()> {
-            loop {
-                if self.interrupted.load(Ordering::SeqCst) {
-                    out.interrupted = true;
-                    return Ok(());
-                }
-                for id in 0..n_workers {
-                    if matches!(slots[id], Slot::Idle) {
-                        if let Some((plan, retries)) = take_next(&mut queue, last_env[id].as_ref()) {
-                            last_env[id] = Some(plan.env.clone());
-                            slots[id] = Slot::Busy(Box::new(self.start(&mut pool, id, plan, retries)?));
-                        }
-                    }
-                }
-                if queue.is_empty() && slots.iter().all(|s| matches!(s, Slot::Idle)) {
-                    return Ok(());
-                }
-                let event = match pool.try_recv() {
-                    Some(e) => Some(e),
-                    None if slots.iter().any(|s| matches!(s, Slot::NeedsActions(..))) => {
-                        self.serve_policy(&mut pool, &mut slots)?;
-                        continue;
-                    }
-                    None => pool.recv_timeout(Duration::from_millis(200)),
-                };
-                let Some(event) = event else { continue };
-                match event {
-                    Event::Message { worker, generation, msg } if generation == pool.generation(worker) => {
-                        let slot = std::mem::replace(&mut slots[worker], Slot::Idle);
-                        slots[worker] = match (slot, msg) {
-                            (Slot::Starting, FromWorker::Hello(h)) => {
-                                if h.protocol_version != WORKER_PROTOCOL_VERSION {
-                                    bail!("worker speaks protocol {} but this orchestrator {}; rebuild", h.protocol_version, WORKER_PROTOCOL_VERSION);
-                                }
-                                if out.packages.is_empty() {
-                                    out.packages = h.packages;
-                                }
-                                Slot::Idle
-                            }
-                            (Slot::Busy(mut ep), FromWorker::EpisodeStarted(s)) => {
-                                ep.env_build_s = s.env_build_s.unwrap_or(0.0);
-                                ep.last_eef = s.obs.eef_pos;
-                                if let Some(r) = self.recorder {
-                                    r.send(RecorderMsg::Start {
-                                        id: ep.rec_id,
-                                        stem: episode_file_stem(&ep.plan.suite, ep.plan.env.task_index, ep.plan.init_state_index),
-                                        description: describe_episode(&ep.plan, &s.task),
-                                    });
-                                    r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(s.obs.clone()), executed: None, phase: None });
-                                }
-                                if let Some(d) = self.dataset.as_deref_mut() {
-                                    d.start(ep.rec_id, &ep.plan, &s.task, &s.obs);
-                                }
-                                ep.task = Some(s.task);
-                                Slot::NeedsActions(ep, Box::new(s.obs))
-                            }
-                            (Slot::Busy(mut ep), FromWorker::Stepped(s)) => {
-                                if !s.expert.is_empty() {
-                                    ep.sent = s.expert.iter().map(|e| e.executed.map(|v| v as f32).to_vec()).collect();
-                                }
-                                // The observations after steps 1..n-1 of the request, then after step n.
-                                for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
-                                    let executed = ep.sent.get(i).cloned();
-                                    if let Some(d) = self.dataset.as_deref_mut() {
-                                        let action = seven(executed.as_deref().unwrap_or_default());
-                                        let label = s.expert.get(i).map(|e| e.label.map(|v| v as f32)).unwrap_or(action);
-                                        d.step(ep.rec_id, action, label, obs);
-                                    }
-                                    if let Some(r) = self.recorder {
-                                        let sim_step = (ep.steps + i + 1) as i64;
-                                        let phase = s.expert.get(i).map(|e| e.phase.clone());
-                                        r.send(RecorderMsg::Step { id: ep.rec_id, sim_step, obs: Box::new(obs.clone()), executed, phase });
-                                    }
-                                }
-                                ep.steps += s.steps_run as usize;
-                                ep.last_eef = s.obs.eef_pos;
-                                if s.done || ep.steps >= ep.plan.max_steps {
-                                    let rec = self.record(&ep, s.done, None);
-                                    self.finish(run_dir, &bar, &mut out, rec, ep.rec_id)?;
-                                    Slot::Idle
-                                } else {
-                                    Slot::NeedsActions(ep, Box::new(s.obs))
-                                }
-                            }
-                            (Slot::Busy(ep), FromWorker::Failed { message }) => {
-                                self.infra_failure(run_dir, &bar, &mut out, &mut queue, *ep, &message)?;
-                                Slot::Idle
-                            }
-                            (_, msg) => bail!("worker {worker} sent an unexpected {}", message_name(&msg)),
-                        };
-                    }
-                    Event::Message { .. } => {} // from a replaced process
-                    Event::Lost { worker, generation, reason } if generation == pool.generation(worker) => {
-                        let message = format!("{reason} (log: {})", pool.log_path(worker).display());
-                        match std::mem::replace(&mut slots[worker], Slot::Starting) {
-                            Slot::Busy(ep) | Slot::NeedsActions(ep, _) => {
-                                self.infra_failure(run_dir, &bar, &mut out, &mut queue, *ep, &message)?
-                            }
-                            Slot::Starting => bail!("env worker {worker} failed to start: {message}"),
-                            Slot::Idle => {}
-                        }
-                        last_env[worker] = None;
-                        pool.replace(worker)?;
-                    }
-                    Event::Lost { .. } => {}
-                }
-            }
-        })();
+        let n_workers = self.workers.min(book.queue.len()).max(1);
+        let mut pool = WorkerPool::spawn(n_workers, self.python, &book.run_dir.dir.join("workers"))?;
+        let mut workers: Vec<WorkerState> = (0..n_workers)
+            .map(|_| WorkerState { slot: Slot::Starting, env: None, deadline: None, start_failures: 0, episodes: 0 })
+            .collect();
+        for w in &mut workers {
+            w.expect("start-up", self.faults.hello_timeout);
+        }
+        let result = self.run_loop(&mut pool, &mut workers, &mut book);
         pool.shutdown();
-        bar.finish_and_clear();
-        result.map(|()| out)
+        book.bar.finish_and_clear();
+        result.map(|()| book.out)
     }
 
-    fn start(&self, pool: &mut WorkerPool, id: usize, plan: EpisodePlan, infra_retries: u32) -> Result<Running> {
+    fn run_loop(&mut self, pool: &mut WorkerPool, workers: &mut [WorkerState], book: &mut Book) -> Result<()> {
+        loop {
+            if self.interrupted.load(Ordering::SeqCst) {
+                book.out.interrupted = true;
+                return Ok(());
+            }
+            for id in 0..workers.len() {
+                let w = &mut workers[id];
+                if !matches!(w.slot, Slot::Idle) || book.queue.is_empty() {
+                    continue;
+                }
+                if self.faults.recycle_after > 0 && w.episodes >= self.faults.recycle_after {
+                    pool.replace(id)?;
+                    *w = WorkerState { slot: Slot::Starting, env: None, deadline: None, start_failures: 0, episodes: 0 };
+                    w.expect("start-up", self.faults.hello_timeout);
+                    continue;
+                }
+                if let Some((plan, retries)) = take_next(&mut book.queue, w.env.as_ref()) {
+                    w.env = Some(plan.env.clone());
+                    w.slot = Slot::Busy(Box::new(self.start(pool, id, plan, retries)));
+                    w.expect("reset", self.faults.reset_timeout);
+                }
+            }
+            if book.queue.is_empty() && workers.iter().all(|w| matches!(w.slot, Slot::Idle)) {
+                return Ok(());
+            }
+            let event = match pool.try_recv() {
+                Some(e) => Some(e),
+                None if workers.iter().any(|w| matches!(w.slot, Slot::NeedsActions(..))) => {
+                    self.serve_policy(pool, workers, book)?;
+                    continue;
+                }
+                None => pool.recv_timeout(Duration::from_millis(200)),
+            };
+            match event {
+                Some(Event::Message { worker, generation, msg }) if generation == pool.generation(worker) => {
+                    self.on_message(pool, workers, book, worker, msg)?
+                }
+                Some(Event::Lost { worker, generation, reason }) if generation == pool.generation(worker) => {
+                    self.lose_worker(pool, &mut workers[worker], worker, book, &reason)?
+                }
+                // From a process already replaced, or nothing within the wait.
+                Some(_) | None => {}
+            }
+            // The watchdog: a worker past its deadline is hung (an EGL stall, a step that never
+            // returns, SIGSTOP); only a kill frees its episode.
+            let now = Instant::now();
+            for id in 0..workers.len() {
+                if let Some((at, what, within)) = workers[id].deadline {
+                    if now > at {
+                        let reason = format!("no reply to {what} within {} s: killed as hung", within.as_secs());
+                        self.lose_worker(pool, &mut workers[id], id, book, &reason)?;
+                    }
+                }
+            }
+        }
+    }
+
+    fn on_message(&mut self, pool: &mut WorkerPool, workers: &mut [WorkerState], book: &mut Book, worker: usize, msg: FromWorker) -> Result<()> {
+        let w = &mut workers[worker];
+        w.deadline = None;
+        let slot = std::mem::replace(&mut w.slot, Slot::Idle);
+        w.slot = match (slot, msg) {
+            (Slot::Starting, FromWorker::Hello(h)) => {
+                if h.protocol_version != WORKER_PROTOCOL_VERSION {
+                    bail!("worker speaks protocol {} but this orchestrator {}; rebuild", h.protocol_version, WORKER_PROTOCOL_VERSION);
+                }
+                if book.out.packages.is_empty() {
+                    book.out.packages = h.packages;
+                }
+                w.start_failures = 0;
+                Slot::Idle
+            }
+            (Slot::Busy(mut ep), FromWorker::EpisodeStarted(s)) => {
+                ep.env_build_s = s.env_build_s.unwrap_or(0.0);
+                ep.last_eef = s.obs.eef_pos;
+                if let Some(r) = self.recorder {
+                    r.send(RecorderMsg::Start {
+                        id: ep.rec_id,
+                        stem: episode_file_stem(&ep.plan.suite, ep.plan.env.task_index, ep.plan.init_state_index),
+                        description: describe_episode(&ep.plan, &s.task),
+                    });
+                    r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(s.obs.clone()), executed: None, phase: None });
+                }
+                if let Some(d) = self.dataset.as_deref_mut() {
+                    d.start(ep.rec_id, &ep.plan, &s.task, &s.obs);
+                }
+                ep.task = Some(s.task);
+                Slot::NeedsActions(ep, Box::new(s.obs))
+            }
+            (Slot::Busy(mut ep), FromWorker::Stepped(s)) => {
+                if !s.expert.is_empty() {
+                    ep.sent = s.expert.iter().map(|e| e.executed.map(|v| v as f32).to_vec()).collect();
+                }
+                // The observations after steps 1..n-1 of the request, then after step n.
+                for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
+                    let executed = ep.sent.get(i).cloned();
+                    if let Some(d) = self.dataset.as_deref_mut() {
+                        let action = seven(executed.as_deref().unwrap_or_default());
+                        let label = s.expert.get(i).map(|e| e.label.map(|v| v as f32)).unwrap_or(action);
+                        d.step(ep.rec_id, action, label, obs);
+                    }
+                    if let Some(r) = self.recorder {
+                        let sim_step = (ep.steps + i + 1) as i64;
+                        let phase = s.expert.get(i).map(|e| e.phase.clone());
+                        r.send(RecorderMsg::Step { id: ep.rec_id, sim_step, obs: Box::new(obs.clone()), executed, phase });
+                    }
+                }
+                ep.steps += s.steps_run as usize;
+                ep.last_eef = s.obs.eef_pos;
+                if s.done || ep.steps >= ep.plan.max_steps {
+                    let rec = self.record(&ep, s.done, None);
+                    w.episodes += 1;
+                    self.finish(book, rec, ep.rec_id)?;
+                    Slot::Idle
+                } else {
+                    Slot::NeedsActions(ep, Box::new(s.obs))
+                }
+            }
+            (slot @ Slot::Busy(_), FromWorker::Failed { message }) => {
+                // A Python exception may leave the interpreter or MuJoCo half-broken: the rerun
+                // gets a fresh process.
+                w.slot = slot;
+                self.lose_worker(pool, w, worker, book, &message)?;
+                return Ok(());
+            }
+            (_, msg) => bail!("worker {worker} sent an unexpected {}", message_name(&msg)),
+        };
+        Ok(())
+    }
+
+    /// Worker `id` crashed, hung, raised or broke its pipe: its episode (if any) is retried or
+    /// recorded as infra, and a fresh process takes the slot.
+    fn lose_worker(&mut self, pool: &mut WorkerPool, w: &mut WorkerState, id: usize, book: &mut Book, reason: &str) -> Result<()> {
+        let message = format!("{reason} (log: {})", pool.log_path(id).display());
+        match std::mem::replace(&mut w.slot, Slot::Starting) {
+            Slot::Busy(ep) | Slot::NeedsActions(ep, _) => self.infra_failure(book, *ep, &message)?,
+            Slot::Starting => {
+                w.start_failures += 1;
+                if w.start_failures >= MAX_START_FAILURES {
+                    bail!("env worker {id} failed to start {} times in a row, last: {message}", w.start_failures);
+                }
+                report(&book.bar, format!("env worker {id} failed to start, starting another: {message}"));
+            }
+            Slot::Idle => {}
+        }
+        pool.replace(id)?;
+        w.env = None;
+        w.episodes = 0;
+        w.expect("start-up", self.faults.hello_timeout);
+        Ok(())
+    }
+
+    fn start(&self, pool: &mut WorkerPool, id: usize, plan: EpisodePlan, infra_retries: u32) -> Running {
         let req = ResetRequest {
             env: plan.env.clone(),
             init_state_index: plan.init_state_index,
@@ -307,10 +439,10 @@ impl Orchestrator<'_> {
                 Actor::Policy(_) => None,
             },
         };
-        pool.send(id, &ToWorker::Reset(req))?;
+        pool.send(id, &ToWorker::Reset(req));
         let rec_id = self.next_rec_id.get();
         self.next_rec_id.set(rec_id + 1);
-        Ok(Running {
+        Running {
             plan,
             task: None,
             started: Instant::now(),
@@ -323,21 +455,23 @@ impl Orchestrator<'_> {
             rec_id,
             sent: Vec::new(),
             keypoint_history: Vec::new(),
-        })
+        }
     }
 
     /// One batched policy call for every worker waiting for actions (or, with the expert,
     /// a request to let each one's expert act).
-    fn serve_policy(&mut self, pool: &mut WorkerPool, slots: &mut [Slot]) -> Result<()> {
-        let waiting: Vec<usize> = (0..slots.len()).filter(|&i| matches!(slots[i], Slot::NeedsActions(..))).collect();
+    fn serve_policy(&mut self, pool: &mut WorkerPool, workers: &mut [WorkerState], book: &mut Book) -> Result<()> {
+        let waiting: Vec<usize> = (0..workers.len()).filter(|&i| matches!(workers[i].slot, Slot::NeedsActions(..))).collect();
+        let step_timeout = self.faults.step_timeout;
         let observe_each_step = self.recorder.is_some() || self.dataset.is_some();
         let policy = match &mut self.actor {
             Actor::Policy(p) => &mut **p,
             Actor::Expert(_) => {
                 for i in waiting {
-                    let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut slots[i], Slot::Idle) else { unreachable!() };
+                    let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut workers[i].slot, Slot::Idle) else { unreachable!() };
                     let steps = self.protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
-                    pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }))?;
+                    pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
+                    workers[i].expect("a step request", step_timeout);
                     if let Some(r) = self.recorder {
                         let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
                         let input = policy_observation(self.protocol, &obs, prompt, 0, &[]);
@@ -345,7 +479,7 @@ impl Orchestrator<'_> {
                         r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
                     }
                     ep.replans += 1;
-                    slots[i] = Slot::Busy(ep);
+                    workers[i].slot = Slot::Busy(ep);
                 }
                 return Ok(());
             }
@@ -353,23 +487,35 @@ impl Orchestrator<'_> {
         let batch: Vec<_> = waiting
             .iter()
             .map(|&i| {
-                let Slot::NeedsActions(ep, obs) = &slots[i] else { unreachable!() };
+                let Slot::NeedsActions(ep, obs) = &workers[i].slot else { unreachable!() };
                 let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
                 policy_observation(self.protocol, obs, prompt, noise_seed(&ep.plan, ep.replans), &ep.keypoint_history)
             })
             .collect();
-        let outputs = policy.infer(&batch).context("policy inference failed")?;
+        let outputs = match policy.infer(&batch) {
+            Ok(o) => o,
+            Err(e) => {
+                // The workers are fine and wait for actions: the episodes restart on them.
+                let message = format!("policy inference failed: {e:#}");
+                for &i in &waiting {
+                    let Slot::NeedsActions(ep, _) = std::mem::replace(&mut workers[i].slot, Slot::Idle) else { unreachable!() };
+                    self.infra_failure(book, *ep, &message)?;
+                }
+                return Ok(());
+            }
+        };
         if outputs.len() != batch.len() {
             bail!("policy returned {} outputs for {} observations", outputs.len(), batch.len());
         }
         for (k, (&i, output)) in waiting.iter().zip(outputs).enumerate() {
-            let Slot::NeedsActions(mut ep, _) = std::mem::replace(&mut slots[i], Slot::Idle) else { unreachable!() };
+            let Slot::NeedsActions(mut ep, _) = std::mem::replace(&mut workers[i].slot, Slot::Idle) else { unreachable!() };
             let n = self.protocol.replan_steps.min(ep.plan.max_steps - ep.steps).min(output.actions.len());
             if n == 0 || output.actions.iter().take(n).any(|a| a.len() != 7) {
                 bail!("policy {} returned a chunk that is not [horizon >= 1][7]", policy.name());
             }
             let actions = output.actions[..n].iter().map(|a| a.iter().map(|&x| x as f64).collect()).collect();
-            pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Given(actions), observe_each_step }))?;
+            pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Given(actions), observe_each_step }));
+            workers[i].expect("a step request", step_timeout);
             ep.sent = output.actions[..n].to_vec();
             if let Some(r) = self.recorder {
                 r.send(RecorderMsg::Replan {
@@ -386,7 +532,7 @@ impl Orchestrator<'_> {
             if ep.keypoint_history.len() > MAX_KEYPOINT_HISTORY {
                 ep.keypoint_history.remove(0);
             }
-            slots[i] = Slot::Busy(ep);
+            workers[i].slot = Slot::Busy(ep);
         }
         Ok(())
     }
@@ -421,29 +567,18 @@ impl Orchestrator<'_> {
         }
     }
 
-    fn infra_failure(
-        &mut self,
-        run_dir: &mut RunDir,
-        bar: &ProgressBar,
-        out: &mut RunOutcome,
-        queue: &mut VecDeque<(EpisodePlan, u32)>,
-        ep: Running,
-        message: &str,
-    ) -> Result<()> {
-        let line = format!(
-            "worker failure on {} task {} init state {}: {}",
-            ep.plan.env.benchmark,
-            ep.plan.env.task_index,
-            ep.plan.init_state_index,
-            message.lines().last().unwrap_or(message)
+    fn infra_failure(&mut self, book: &mut Book, ep: Running, message: &str) -> Result<()> {
+        report(
+            &book.bar,
+            format!(
+                "worker failure on {} task {} init state {}: {}",
+                ep.plan.env.benchmark,
+                ep.plan.env.task_index,
+                ep.plan.init_state_index,
+                message.lines().last().unwrap_or(message)
+            ),
         );
-        // A hidden bar (stderr not a terminal: logs, CI) would swallow println.
-        if bar.is_hidden() {
-            eprintln!("{line}");
-        } else {
-            bar.println(line);
-        }
-        if ep.infra_retries < MAX_INFRA_RETRIES {
+        if ep.infra_retries < self.faults.max_retries {
             if let Some(r) = self.recorder {
                 r.send(RecorderMsg::Discard { id: ep.rec_id });
             }
@@ -451,14 +586,23 @@ impl Orchestrator<'_> {
                 d.discard(ep.rec_id);
             }
             // The retry starts the episode from scratch, so the record is as if it ran once.
-            queue.push_front((ep.plan, ep.infra_retries + 1));
+            book.queue.push_front((ep.plan, ep.infra_retries + 1));
             return Ok(());
         }
         let rec = self.record(&ep, false, Some(message.to_string()));
-        self.finish(run_dir, bar, out, rec, ep.rec_id)
+        self.finish(book, rec, ep.rec_id)?;
+        if let Some(why) = infra_stop_reason(&book.out.new_records) {
+            bail!(
+                "stopping: {why}, last: {}; the {} records so far are kept in {} (worker logs in workers/); fix the setup and rerun the same command to resume",
+                message.lines().last().unwrap_or(message),
+                book.out.new_records.len(),
+                book.run_dir.dir.display()
+            );
+        }
+        Ok(())
     }
 
-    fn finish(&mut self, run_dir: &mut RunDir, bar: &ProgressBar, out: &mut RunOutcome, rec: EpisodeRecord, rec_id: u64) -> Result<()> {
+    fn finish(&mut self, book: &mut Book, rec: EpisodeRecord, rec_id: u64) -> Result<()> {
         // The episode's data is on disk before its record: a resume never skips a missing file.
         if let Some(d) = self.dataset.as_deref_mut() {
             if rec.success {
@@ -475,11 +619,11 @@ impl Orchestrator<'_> {
             };
             r.send(RecorderMsg::Finish { id: rec_id, outcome, success: rec.success });
         }
-        run_dir.append(&rec)?;
-        out.new_records.push(rec);
-        let successes = run_dir.previous.iter().chain(&out.new_records).filter(|r| r.success).count();
-        bar.set_message(format!("{successes} successes"));
-        bar.inc(1);
+        book.run_dir.append(&rec)?;
+        book.out.new_records.push(rec);
+        let successes = book.run_dir.previous.iter().chain(&book.out.new_records).filter(|r| r.success).count();
+        book.bar.set_message(format!("{successes} successes"));
+        book.bar.inc(1);
         Ok(())
     }
 
@@ -492,6 +636,16 @@ impl Orchestrator<'_> {
         bar.set_position(done as u64);
         bar.set_message(format!("{successes} successes"));
         bar
+    }
+}
+
+/// A line on stderr above the progress bar (a hidden bar, when stderr is not a terminal,
+/// would swallow `println`).
+fn report(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
     }
 }
 

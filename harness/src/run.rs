@@ -123,6 +123,7 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         recorder: recorder.as_ref(),
         dataset: dataset.as_mut(),
         next_rec_id: Default::default(),
+        faults: spec.faults,
     };
     let outcome = orch.run(plan, &mut run_dir);
     if let Some(r) = recorder {

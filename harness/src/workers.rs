@@ -104,15 +104,19 @@ impl WorkerPool {
         self.log_dir.join(format!("worker-{id}.log"))
     }
 
-    /// Sends a request; a broken pipe surfaces as a `Lost` event from the reader thread.
-    pub fn send(&mut self, id: usize, msg: &ToWorker) -> Result<()> {
-        write_frame(&mut self.workers[id].stdin, msg).with_context(|| format!("sending to worker {id}"))
+    /// Sends a request. A worker that cannot take it (it died, its pipe broke) is killed, so
+    /// the failure arrives as the `Lost` event of its reader thread, like any other death.
+    pub fn send(&mut self, id: usize, msg: &ToWorker) {
+        if write_frame(&mut self.workers[id].stdin, msg).is_err() {
+            kill_group(&self.workers[id].child);
+        }
     }
 
-    /// Kills worker `id` and starts a fresh one in its slot.
+    /// Kills worker `id` (its whole process group: it may be stopped or mid-render) and starts
+    /// a fresh one in its slot.
     pub fn replace(&mut self, id: usize) -> Result<()> {
         let old = &mut self.workers[id];
-        let _ = old.child.kill();
+        kill_group(&old.child);
         let _ = old.child.wait();
         let generation = old.generation + 1;
         self.workers[id] = self.start(id, generation)?;
@@ -143,8 +147,16 @@ impl WorkerPool {
                 }
                 std::thread::sleep(Duration::from_millis(20));
             }
-            let _ = w.child.kill();
+            kill_group(&w.child);
             let _ = w.child.wait();
         }
+    }
+}
+
+/// SIGKILL to a worker's process group (each worker leads its own, see `start`).
+fn kill_group(child: &Child) {
+    // SAFETY: kill(2) on a process group this pool created; a group already gone gives ESRCH.
+    unsafe {
+        libc::kill(-(child.id() as i32), libc::SIGKILL);
     }
 }

@@ -1,0 +1,144 @@
+//! Worker faults through the binary: a hung worker, an orchestrator killed by SIGKILL, a setup
+//! where every episode fails as infra.
+
+mod common;
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{eval, eval_ok, records, without_timing};
+use serde_json::Value;
+
+/// libero_spatial task 0, init states 0..trials, 20 policy steps (zero policy).
+fn run_args(out: &std::path::Path, workers: usize, trials: usize) -> Vec<String> {
+    let (w, t) = (workers.to_string(), trials.to_string());
+    let args = ["--suite", "libero-spatial", "--tasks", "0", "--trials", &t, "--workers", &w, "--max-steps", "20", "--out"];
+    args.iter().map(|s| s.to_string()).chain([out.to_str().unwrap().to_string()]).collect()
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
+/// Pids of the `geopredict-eval worker` processes whose parent is `parent`.
+fn worker_pids(parent: u32) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        // stat: "pid (comm) state ppid ..."; comm may hold spaces, so split after the ')'.
+        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+        if ppid == Some(parent) && cmdline.split(|&b| b == 0).any(|a| a == b"worker") {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+/// Whether `pid` still runs (a zombie waiting for a reaper does not).
+fn alive(pid: i32) -> bool {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    match stat.rsplit_once(')') {
+        Some((_, rest)) => !rest.trim_start().starts_with(['Z', 'X']),
+        None => false,
+    }
+}
+
+fn first_worker(child: &Child) -> i32 {
+    let t0 = Instant::now();
+    loop {
+        if let Some(&pid) = worker_pids(child.id()).first() {
+            return pid;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "no worker appeared");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_stopped_worker_is_killed_at_its_deadline_and_the_episode_rerun_to_the_same_record() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (calm, hung) = (tmp.path().join("calm"), tmp.path().join("hung"));
+    eval_ok(&strs(&run_args(&calm, 1, 1)));
+
+    let mut child = Command::new(common::bin())
+        .args(run_args(&hung, 1, 1))
+        .args(["--worker-timeout", "60"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let victim = first_worker(&child);
+    std::thread::sleep(Duration::from_secs(6));
+    // SAFETY: kill(2) of the worker this test saw under its own child. SIGSTOP is a hang that
+    // no pipe reports: the process lives, holds its pipes and never answers.
+    assert_eq!(unsafe { libc::kill(victim, libc::SIGSTOP) }, 0);
+    let status = child.wait().unwrap();
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+    assert!(status.success(), "{stderr}");
+    assert!(stderr.contains("within 60 s: killed as hung"), "the hang is reported: {stderr}");
+    assert!(!alive(victim), "the stopped worker was killed");
+
+    let (a, b) = (records(&calm), records(&hung));
+    assert_eq!((a.len(), b.len()), (1, 1));
+    assert_eq!(b[0]["infra_retries"], 1);
+    let same = |r: &Value| {
+        let mut r = without_timing(r);
+        r.as_object_mut().unwrap().remove("infra_retries");
+        r
+    };
+    assert_eq!(same(&a[0]), same(&b[0]), "the rerun gives the undisturbed record");
+}
+
+#[test]
+fn workers_die_with_an_orchestrator_killed_by_sigkill() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut child = Command::new(common::bin()).args(run_args(&out, 2, 2)).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let first = first_worker(&child);
+    std::thread::sleep(Duration::from_secs(3));
+    let workers = worker_pids(child.id());
+    assert!(workers.contains(&first));
+    child.kill().unwrap(); // SIGKILL: no handler, no shutdown message, no closed-pipe read
+    child.wait().unwrap();
+    let t0 = Instant::now();
+    while workers.iter().any(|&p| alive(p)) {
+        assert!(t0.elapsed() < Duration::from_secs(10), "orphaned workers {workers:?} still run");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// A 2-D float64 .npy file of `rows x cols` zeros.
+fn write_npy(path: &std::path::Path, rows: usize, cols: usize) {
+    let mut header = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': ({rows}, {cols}), }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend((header.len() as u16).to_le_bytes());
+    bytes.extend(header.as_bytes());
+    bytes.extend(std::iter::repeat_n(0u8, rows * cols * 8));
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn a_run_whose_first_episodes_all_fail_as_infra_stops_with_one_error_and_keeps_its_records() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (states, out) = (tmp.path().join("wrong.npy"), tmp.path().join("run"));
+    // 10 numbers per state where the task's MuJoCo state has dozens: every reset raises.
+    write_npy(&states, 5, 10);
+    let mut args = run_args(&out, 1, 5);
+    args.extend(["--max-retries", "0", "--init-states", states.to_str().unwrap()].map(String::from));
+    let o = eval(&strs(&args));
+    let stderr = String::from_utf8(o.stderr).unwrap();
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    let last = stderr.trim_end().lines().last().unwrap();
+    assert!(last.starts_with("error: stopping: the first 3 episodes all failed as infra"), "{stderr}");
+    assert!(last.contains("rerun the same command"), "says what to do: {last}");
+    let recs = records(&out);
+    assert_eq!(recs.len(), 3, "the records so far are kept");
+    assert!(recs.iter().all(|r| r["failure_kind"] == "infra" && r["infra_retries"] == 0), "{recs:?}");
+}
