@@ -209,7 +209,7 @@ mod tests {
 
     #[test]
     fn model_resize_matches_jax_image_resize() {
-        // policy/tests/fixtures/jax_resize.bin: openpi's resize-with-pad through
+        // policy/tests/fixtures/jax_resize.bin (envs/python/tools/make_jax_resize_fixture.py): openpi's resize-with-pad through
         // jax.image.resize(method="linear") 0.10.2, rounded to u8, on these formula images.
         let jax = include_bytes!("../tests/fixtures/jax_resize.bin");
         let image = |h: usize, w: usize| -> Vec<u8> {
