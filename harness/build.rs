@@ -12,7 +12,10 @@ fn main() {
     pyo3_build_config::add_libpython_rpath_link_args();
     println!("cargo:rerun-if-env-changed=PYO3_PYTHON");
 
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    // The variable cargo sets for this run, not `env!` (baked in when the script was compiled):
+    // one target dir serves several clones, and a script compiled for another clone would
+    // look for .git there, find none, stamp "unknown" and never run again.
+    let root = Path::new(&std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR")).join("..");
     let git = |args: &[&str]| Command::new("git").arg("-C").arg(&root).args(args).output().ok().filter(|o| o.status.success());
     let revision = match git(&["rev-parse", "--short=12", "HEAD"]) {
         Some(rev) => {

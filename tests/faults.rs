@@ -1,5 +1,6 @@
-//! Worker faults through the binary: a hung worker, an orchestrator killed by SIGKILL, a setup
-//! where every episode fails as infra.
+//! Runs that survive faults and folders that cannot mix results, through the binary: a hung
+//! worker, an orchestrator killed by SIGKILL, a setup where every episode fails as infra, a
+//! resume with other checkpoint content or init states, two runs into one folder.
 
 mod common;
 
@@ -141,4 +142,70 @@ fn a_run_whose_first_episodes_all_fail_as_infra_stops_with_one_error_and_keeps_i
     let recs = records(&out);
     assert_eq!(recs.len(), 3, "the records so far are kept");
     assert!(recs.iter().all(|r| r["failure_kind"] == "infra" && r["infra_retries"] == 0), "{recs:?}");
+}
+
+/// Copies a checkpoint folder's files (not its subfolders).
+fn copy_checkpoint(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        if e.path().is_file() {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+fn refused_in_one_line(args: &[String], needle: &str) {
+    let o = eval(&strs(args));
+    let err = String::from_utf8(o.stderr).unwrap();
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err}");
+    assert!(err.starts_with("error: ") && err.contains(needle), "{needle:?} in {err}");
+}
+
+#[test]
+fn a_resume_with_other_checkpoint_content_or_init_states_is_refused_and_nothing_touched() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ckpt = tmp.path().join("ckpt");
+    copy_checkpoint(&geopredict_envs::pyenv::project_root().join("checkpoints/geopredict-small-libero-object"), &ckpt);
+    let out = tmp.path().join("run");
+    let mut args = run_args(&out, 1, 1);
+    args[9] = "5".into(); // --max-steps 5: the episode only has to exist
+    args.extend(["--policy", "geopredict", "--checkpoint", ckpt.to_str().unwrap()].map(String::from));
+    eval_ok(&strs(&args));
+    let before = std::fs::read(out.join("episodes.jsonl")).unwrap();
+    // Same path, other content: the weights at the path were replaced (here: their norm stats).
+    let stats = ckpt.join("norm_stats.json");
+    let text = std::fs::read_to_string(&stats).unwrap();
+    std::fs::write(&stats, text.replacen('1', "2", 1)).unwrap();
+    refused_in_one_line(&args, "checkpoint content");
+    assert_eq!(std::fs::read(out.join("episodes.jsonl")).unwrap(), before);
+
+    // An init-states file, then another one with the same shape.
+    let (a, b) = (tmp.path().join("a.npy"), tmp.path().join("b.npy"));
+    write_npy(&a, 2, 10);
+    let mut other = std::fs::read(&a).unwrap();
+    *other.last_mut().unwrap() = 0x3f; // a different last number, the same shape
+    std::fs::write(&b, other).unwrap();
+    let out = tmp.path().join("states");
+    let mut args = run_args(&out, 1, 1);
+    args.extend(["--max-retries", "0", "--init-states", a.to_str().unwrap()].map(String::from));
+    eval_ok(&strs(&args)); // one infra record (the states do not fit the task), exit 0
+    let before = std::fs::read(out.join("episodes.jsonl")).unwrap();
+    let n = args.len();
+    args[n - 1] = b.to_str().unwrap().into();
+    refused_in_one_line(&args, "init-states file");
+    assert_eq!(std::fs::read(out.join("episodes.jsonl")).unwrap(), before);
+}
+
+#[test]
+fn a_second_run_into_a_folder_being_written_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut args = run_args(&out, 1, 1);
+    args[9] = "400".into();
+    let mut first = Command::new(common::bin()).args(&args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    first_worker(&first); // the folder is open and locked before any worker starts
+    refused_in_one_line(&args, &format!("another geopredict-eval run (pid {})", first.id()));
+    first.kill().unwrap();
+    first.wait().unwrap();
 }

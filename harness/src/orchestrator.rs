@@ -340,6 +340,10 @@ impl Orchestrator<'_> {
                 if h.protocol_version != WORKER_PROTOCOL_VERSION {
                     bail!("worker speaks protocol {} but this orchestrator {}; rebuild", h.protocol_version, WORKER_PROTOCOL_VERSION);
                 }
+                if let Some(old) = &book.run_dir.existing {
+                    // Before this worker gets an episode: a folder never mixes stacks.
+                    crate::records::check_same_packages(&book.run_dir.dir, &old.packages, &h.packages)?;
+                }
                 if book.out.packages.is_empty() {
                     book.out.packages = h.packages;
                 }

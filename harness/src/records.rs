@@ -6,7 +6,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs::{self, File, OpenOptions};
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -69,6 +69,12 @@ pub struct RunInfo {
     pub python_stack: String,
     /// Filled from the first worker's Hello.
     pub packages: BTreeMap<String, String>,
+    /// sha256 (12 hex) over the checkpoint's files and the tokenizer: a path is no identity.
+    #[serde(default)]
+    pub checkpoint_hash: Option<String>,
+    /// sha256 (12 hex) of the `--init-states` file.
+    #[serde(default)]
+    pub init_states_hash: Option<String>,
     pub created: String,
     pub command: Vec<String>,
 }
@@ -76,22 +82,57 @@ pub struct RunInfo {
 pub const EPISODES_FILE: &str = "episodes.jsonl";
 pub const RUN_FILE: &str = "run.json";
 
-/// Reads every record of a folder's `episodes.jsonl` (empty if there is none).
-pub fn read_records(dir: &Path) -> Result<Vec<EpisodeRecord>> {
+pub const TORN_FILE: &str = "episodes.jsonl.torn";
+pub const LOCK_FILE: &str = ".lock";
+
+/// A folder's `episodes.jsonl` as read: one record per episode key (the first), and where a
+/// torn last line starts (what a kill -9 or a power cut mid-append leaves).
+struct ReadRecords {
+    records: Vec<EpisodeRecord>,
+    duplicates: usize,
+    torn: Option<(u64, String)>,
+}
+
+fn read_all(dir: &Path) -> Result<ReadRecords> {
     let path = dir.join(EPISODES_FILE);
-    let Ok(file) = File::open(&path) else { return Ok(Vec::new()) };
-    let mut out = Vec::new();
-    for (i, line) in BufReader::new(file).lines().enumerate() {
-        let line = line?;
+    let mut out = ReadRecords { records: Vec::new(), duplicates: 0, torn: None };
+    let Ok(bytes) = fs::read(&path) else { return Ok(out) };
+    let text = String::from_utf8_lossy(&bytes);
+    let mut seen = BTreeSet::new();
+    let mut offset = 0u64;
+    let lines: Vec<&str> = text.split_inclusive('\n').collect();
+    let last = lines.iter().rposition(|l| !l.trim().is_empty());
+    for (i, line) in lines.iter().enumerate() {
+        let start = offset;
+        offset += line.len() as u64;
         if line.trim().is_empty() {
             continue;
         }
-        let rec: EpisodeRecord = serde_json::from_str(&line).with_context(|| {
-            format!("{} line {} is corrupt; move the file away or choose another --out", path.display(), i + 1)
-        })?;
-        out.push(rec);
+        match serde_json::from_str::<EpisodeRecord>(line) {
+            Ok(rec) if seen.insert(rec.key()) => out.records.push(rec),
+            Ok(_) => out.duplicates += 1,
+            Err(_) if Some(i) == last => out.torn = Some((start, line.to_string())),
+            Err(_) => bail!("{} line {} is corrupt; move the file away or choose another --out", path.display(), i + 1),
+        }
     }
     Ok(out)
+}
+
+/// Every episode's record in a folder's `episodes.jsonl` (empty if there is none): the first
+/// per episode key, a torn last line skipped with a warning (the next run sets it aside).
+pub fn read_records(dir: &Path) -> Result<Vec<EpisodeRecord>> {
+    let read = read_all(dir)?;
+    warn_read(dir, &read);
+    Ok(read.records)
+}
+
+fn warn_read(dir: &Path, read: &ReadRecords) {
+    if read.duplicates > 0 {
+        eprintln!("warning: {} holds {} duplicate records of episodes; the first of each is used", dir.join(EPISODES_FILE).display(), read.duplicates);
+    }
+    if read.torn.is_some() {
+        eprintln!("warning: {} ends in a torn line (a run killed mid-write); its episode is not counted", dir.join(EPISODES_FILE).display());
+    }
 }
 
 pub fn read_run_info(dir: &Path) -> Result<Option<RunInfo>> {
@@ -105,34 +146,49 @@ pub fn read_run_info(dir: &Path) -> Result<Option<RunInfo>> {
     Ok(Some(info))
 }
 
-/// An output folder opened for appending.
+/// An output folder opened for appending, locked against a second writer while it lives.
 pub struct RunDir {
     pub dir: PathBuf,
     pub previous: Vec<EpisodeRecord>,
+    /// run.json as the folder had it (None: this run created the folder).
+    pub existing: Option<RunInfo>,
     episodes: File,
+    _lock: File,
 }
 
 impl RunDir {
-    /// Opens or creates `dir` for `info`'s protocol and policy. Refuses a folder holding
-    /// results of another protocol or policy, or corrupt results.
+    /// Opens or creates `dir` for `info`. Refuses, before writing anything, a folder holding
+    /// results of another protocol, policy, checkpoint content, init-states file or Python
+    /// stack, corrupt results, or one another run is writing.
     pub fn open(dir: &Path, info: &RunInfo) -> Result<Self> {
-        let previous = read_records(dir)?;
+        let read = read_all(dir)?;
         let existing = read_run_info(dir)?;
         if let Some(old) = &existing {
             check_same_run(dir, &old.protocol, &old.protocol_hash, &old.policy, info)?;
+            check_same_inputs(dir, old, info)?;
         }
-        for r in &previous {
+        for r in &read.records {
             check_same_run(dir, &r.protocol, &r.protocol_hash, &r.policy, info)?;
         }
-        if existing.is_none() && !previous.is_empty() {
-            bail!("{} has episodes but no {RUN_FILE}; choose another --out", dir.display());
+        if existing.is_none() && (!read.records.is_empty() || read.torn.is_some()) {
+            bail!(
+                "{} has an {EPISODES_FILE} but no {RUN_FILE}: not a whole geopredict-eval run folder (corrupt, or made by something else); choose another --out",
+                dir.display()
+            );
         }
         fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+        let lock = lock_folder(dir)?;
         if existing.is_none() {
             write_atomic(&dir.join(RUN_FILE), serde_json::to_string_pretty(info)?.as_bytes())?;
         }
+        if read.duplicates > 0 {
+            warn_read(dir, &ReadRecords { records: Vec::new(), duplicates: read.duplicates, torn: None });
+        }
+        if let Some((at, line)) = &read.torn {
+            set_aside_torn(dir, *at, line)?;
+        }
         let episodes = OpenOptions::new().create(true).append(true).open(dir.join(EPISODES_FILE))?;
-        Ok(Self { dir: dir.to_path_buf(), previous, episodes })
+        Ok(Self { dir: dir.to_path_buf(), previous: read.records, existing, episodes, _lock: lock })
     }
 
     /// Episodes already recorded (resume skips them).
@@ -158,6 +214,81 @@ impl RunDir {
         }
         Ok(())
     }
+}
+
+/// Takes `dir/.lock` (an advisory lock the OS drops when the process dies, however it dies).
+fn lock_folder(dir: &Path) -> Result<File> {
+    let path = dir.join(LOCK_FILE);
+    let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path)
+        .with_context(|| format!("cannot open {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(fs::TryLockError::WouldBlock) => {
+            let holder = fs::read_to_string(&path).unwrap_or_default();
+            bail!(
+                "another geopredict-eval run (pid {}) is writing to {}; wait for it to finish or choose another --out",
+                holder.trim(),
+                dir.display()
+            );
+        }
+        Err(fs::TryLockError::Error(e)) => return Err(e).with_context(|| format!("cannot lock {}", path.display())),
+    }
+    file.set_len(0)?;
+    file.write_all(std::process::id().to_string().as_bytes())?;
+    Ok(file)
+}
+
+/// Moves a torn last line of episodes.jsonl to episodes.jsonl.torn and cuts it off: the
+/// episode it began to record runs again.
+fn set_aside_torn(dir: &Path, at: u64, line: &str) -> Result<()> {
+    let torn = dir.join(TORN_FILE);
+    let mut aside = OpenOptions::new().create(true).append(true).open(&torn)?;
+    aside.write_all(line.as_bytes())?;
+    if !line.ends_with('\n') {
+        aside.write_all(b"\n")?;
+    }
+    aside.sync_data()?;
+    let episodes = OpenOptions::new().write(true).open(dir.join(EPISODES_FILE))?;
+    episodes.set_len(at)?;
+    episodes.sync_data()?;
+    eprintln!(
+        "warning: {} ended in a torn line (a run killed mid-write); moved to {}, and its episode runs again",
+        dir.join(EPISODES_FILE).display(),
+        torn.display()
+    );
+    Ok(())
+}
+
+/// What else must match for two runs' episodes to share a table.
+fn check_same_inputs(dir: &Path, old: &RunInfo, new: &RunInfo) -> Result<()> {
+    let differs = |what: &str, a: &Option<String>, b: &Option<String>| -> Result<()> {
+        if a != b {
+            let show = |v: &Option<String>| v.clone().unwrap_or_else(|| "none".into());
+            bail!("{} holds results made with {what} {}, this run has {}; choose another --out", dir.display(), show(a), show(b));
+        }
+        Ok(())
+    };
+    if old.python_stack != new.python_stack {
+        bail!("{} holds results of the {} Python stack, not {}; choose another --out", dir.display(), old.python_stack, new.python_stack);
+    }
+    differs("checkpoint content (sha256)", &old.checkpoint_hash, &new.checkpoint_hash)?;
+    differs("init-states file (sha256)", &old.init_states_hash, &new.init_states_hash)
+}
+
+/// Refuses a worker whose package versions differ from those the folder's episodes ran with.
+pub fn check_same_packages(dir: &Path, old: &BTreeMap<String, String>, new: &BTreeMap<String, String>) -> Result<()> {
+    if old.is_empty() || old == new {
+        return Ok(());
+    }
+    let diff: Vec<String> = old
+        .keys()
+        .chain(new.keys())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .filter(|k| old.get(*k) != new.get(*k))
+        .map(|k| format!("{k} {} vs {}", old.get(k).map_or("none", String::as_str), new.get(k).map_or("none", String::as_str)))
+        .collect();
+    bail!("{} holds results of other package versions ({}); choose another --out", dir.display(), diff.join(", "))
 }
 
 fn check_same_run(dir: &Path, protocol: &str, hash: &str, policy: &str, info: &RunInfo) -> Result<()> {
@@ -222,6 +353,8 @@ pub(crate) mod tests {
             policy: policy.into(),
             python_stack: "reference".into(),
             packages: BTreeMap::new(),
+            checkpoint_hash: None,
+            init_states_hash: None,
             created: "now".into(),
             command: vec![],
         }
@@ -233,6 +366,7 @@ pub(crate) mod tests {
         let mut run = RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
         run.append(&record(0, 0, true)).unwrap();
         run.append(&record(0, 1, false)).unwrap();
+        drop(run); // the run ends, and with it its lock
         let again = RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
         assert_eq!(again.previous.len(), 2);
         assert!(again.done_keys().contains(&("libero_object".into(), 0, 1)));
@@ -252,15 +386,89 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn corrupt_results_name_the_line() {
+    fn corruption_before_the_last_line_is_refused_and_names_the_line() {
         let dir = tempfile::tempdir().unwrap();
-        RunDir::open(dir.path(), &info("abc", "zero")).unwrap().append(&record(0, 0, true)).unwrap();
+        let mut run = RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
+        run.append(&record(0, 0, true)).unwrap();
+        drop(run);
         let path = dir.path().join(EPISODES_FILE);
         let mut text = fs::read_to_string(&path).unwrap();
         text.push_str("{\"suite\": tru\n");
+        text.push_str(&serde_json::to_string(&record(0, 2, true)).unwrap());
+        text.push('\n');
         fs::write(&path, &text).unwrap();
         let err = format!("{:#}", RunDir::open(dir.path(), &info("abc", "zero")).err().unwrap());
         assert!(err.contains("line 2 is corrupt"), "{err}");
         assert_eq!(fs::read_to_string(&path).unwrap(), text);
+        assert!(!dir.path().join(TORN_FILE).exists());
+    }
+
+    #[test]
+    fn a_torn_last_line_is_set_aside_and_its_episode_runs_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
+        run.append(&record(0, 0, true)).unwrap();
+        drop(run);
+        let path = dir.path().join(EPISODES_FILE);
+        let whole = fs::read_to_string(&path).unwrap();
+        let half = &serde_json::to_string(&record(0, 1, true)).unwrap()[..40];
+        fs::write(&path, format!("{whole}{half}")).unwrap();
+        // Readers skip it; opening the folder moves it aside and cuts it off.
+        assert_eq!(read_records(dir.path()).unwrap().len(), 1);
+        let mut run = RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
+        assert_eq!(run.previous.len(), 1);
+        assert!(!run.done_keys().contains(&("libero_object".into(), 0, 1)));
+        assert_eq!(fs::read_to_string(&path).unwrap(), whole);
+        assert_eq!(fs::read_to_string(dir.path().join(TORN_FILE)).unwrap(), format!("{half}\n"));
+        run.append(&record(0, 1, false)).unwrap();
+        assert_eq!(read_records(dir.path()).unwrap().len(), 2);
+    }
+
+    #[test]
+    fn a_second_writer_is_refused_while_the_first_holds_the_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let first = RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
+        let err = RunDir::open(dir.path(), &info("abc", "zero")).err().unwrap().to_string();
+        assert!(err.contains("another geopredict-eval run") && err.contains(&std::process::id().to_string()), "{err}");
+        drop(first);
+        RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
+    }
+
+    #[test]
+    fn duplicate_records_count_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut run = RunDir::open(dir.path(), &info("abc", "zero")).unwrap();
+        run.append(&record(0, 0, true)).unwrap();
+        run.append(&record(0, 0, false)).unwrap();
+        let recs = read_records(dir.path()).unwrap();
+        assert_eq!(recs.len(), 1);
+        assert!(recs[0].success, "the first record of the episode is kept");
+    }
+
+    #[test]
+    fn another_checkpoint_content_init_states_stack_or_packages_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut a = info("abc", "zero");
+        a.checkpoint_hash = Some("111111111111".into());
+        a.init_states_hash = Some("222222222222".into());
+        RunDir::open(dir.path(), &a).unwrap().append(&record(0, 0, true)).unwrap();
+        let before = fs::read(dir.path().join(EPISODES_FILE)).unwrap();
+        let mut b = a.clone();
+        b.checkpoint_hash = Some("333333333333".into());
+        let err = RunDir::open(dir.path(), &b).err().unwrap().to_string();
+        assert!(err.contains("checkpoint content") && err.contains("111111111111") && err.contains("333333333333"), "{err}");
+        let mut b = a.clone();
+        b.init_states_hash = None;
+        assert!(RunDir::open(dir.path(), &b).err().unwrap().to_string().contains("init-states file"));
+        let mut b = a.clone();
+        b.python_stack = "current".into();
+        assert!(RunDir::open(dir.path(), &b).err().unwrap().to_string().contains("Python stack"));
+        assert_eq!(fs::read(dir.path().join(EPISODES_FILE)).unwrap(), before);
+        let old = BTreeMap::from([("mujoco".to_string(), "2.3.7".to_string())]);
+        let new = BTreeMap::from([("mujoco".to_string(), "3.3.0".to_string())]);
+        let err = check_same_packages(dir.path(), &old, &new).unwrap_err().to_string();
+        assert!(err.contains("mujoco 2.3.7 vs 3.3.0"), "{err}");
+        check_same_packages(dir.path(), &old, &old).unwrap();
+        check_same_packages(dir.path(), &BTreeMap::new(), &new).unwrap();
     }
 }

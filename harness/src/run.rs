@@ -64,8 +64,48 @@ pub fn policy_id(spec: &RunSpec, name: &str) -> String {
     }
 }
 
-pub fn run_info(spec: &RunSpec, policy_name: &str) -> RunInfo {
-    RunInfo {
+/// sha256 (12 hex) over files, in order, each as its name, length and bytes.
+pub fn files_hash(files: &[std::path::PathBuf]) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    for path in files {
+        let mut f = std::fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
+        h.update(path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default().as_bytes());
+        h.update(f.metadata()?.len().to_le_bytes());
+        loop {
+            let n = f.read(&mut buf)?;
+            if n == 0 {
+                break;
+            }
+            h.update(&buf[..n]);
+        }
+    }
+    Ok(h.finalize().iter().take(6).map(|b| format!("{b:02x}")).collect())
+}
+
+/// The checkpoint's identity: its config, weights, norm stats and tokenizer (`--tokenizer`
+/// too), whatever path they sit at. Training state and notes are not part of it.
+pub fn checkpoint_hash(spec: &RunSpec) -> Result<Option<String>> {
+    let Some(dir) = &spec.checkpoint else { return Ok(None) };
+    let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read the checkpoint folder {}", dir.display()))?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            (name.ends_with(".safetensors") && name != "train_state.safetensors")
+                || matches!(name.as_str(), "config.json" | "norm_stats.json" | "tokenizer.model" | "paligemma_tokenizer.model")
+        })
+        .collect();
+    files.sort();
+    files.extend(spec.tokenizer.iter().cloned());
+    Ok(Some(files_hash(&files)?))
+}
+
+pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
+    Ok(RunInfo {
         harness_version: env!("CARGO_PKG_VERSION").to_string(),
         git_revision: crate::stamp::git_revision(),
         protocol: spec.protocol.name.clone(),
@@ -74,9 +114,11 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> RunInfo {
         policy: policy_name.to_string(),
         python_stack: spec.stack.name().to_string(),
         packages: Default::default(),
+        checkpoint_hash: checkpoint_hash(spec)?,
+        init_states_hash: spec.init_states.as_ref().map(|p| files_hash(std::slice::from_ref(p))).transpose()?,
         created: crate::stamp::utc_iso(crate::stamp::unix_now()),
         command: std::env::args().collect(),
-    }
+    })
 }
 
 pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
@@ -90,7 +132,7 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         (None, Some(e)) => crate::expert::policy_id(e),
         (None, None) => unreachable!("no policy and no expert"),
     };
-    let info = run_info(spec, &id);
+    let info = run_info(spec, &id)?;
     if spec.record {
         crate::dataset::refuse_non_dataset(&spec.out)?;
     }
