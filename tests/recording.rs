@@ -2,6 +2,8 @@
 
 mod common;
 
+use std::os::unix::process::CommandExt;
+
 use std::process::Command;
 
 use common::{eval_ok, python_tool, records, rerun_cli};
@@ -119,12 +121,16 @@ fn rerun_connect_streams_to_a_running_viewer_instead_of_files() {
     let received = tmp.path().join("received.rrd");
     // A headless rerun that saves what it receives stands in for the viewer.
     let port = 20000 + std::process::id() % 20000;
+    // pip's `rerun` is a wrapper that starts the real server: both get their own process
+    // group, so the test can stop the server too (it would outlive the suite).
     let mut viewer = Command::new(rerun_cli())
         .args(["--port", &port.to_string(), "--save", received.to_str().unwrap()])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
+        .process_group(0)
         .spawn()
         .unwrap();
+    let group = -(viewer.id() as i32);
     std::thread::sleep(std::time::Duration::from_secs(3));
     let out = tmp.path().join("run");
     let url = format!("rerun+http://127.0.0.1:{port}/proxy");
@@ -132,8 +138,16 @@ fn rerun_connect_streams_to_a_running_viewer_instead_of_files() {
     args.extend(["--rerun-connect", &url, "--out", out.to_str().unwrap()]);
     let result = std::panic::catch_unwind(|| eval_ok(&args));
     std::thread::sleep(std::time::Duration::from_secs(2));
-    viewer.kill().unwrap();
-    viewer.wait().unwrap();
+    // SAFETY: kill(2) of the process group this test created. SIGINT lets the server flush
+    // what it saved; SIGKILL then makes sure nothing of the group is left.
+    unsafe { libc::kill(group, libc::SIGINT) };
+    let t0 = std::time::Instant::now();
+    while viewer.try_wait().unwrap().is_none() && t0.elapsed().as_secs() < 10 {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    unsafe { libc::kill(group, libc::SIGKILL) };
+    let _ = viewer.wait();
     result.unwrap();
     assert!(!out.join("recordings").exists(), "streamed, not written");
     let printed = rerun(&["rrd", "print", "-v", received.to_str().unwrap()]);

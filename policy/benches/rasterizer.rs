@@ -174,14 +174,19 @@ fn save_scene(g: &Gaussians, cam: &Camera, grad: &[f32], path: &Path) -> anyhow:
 fn numpy_check(python: &str, input: &Path, depth: &[f32], alpha: &[f32], iters: usize) -> anyhow::Result<()> {
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../envs/python/tools/rasterize_numpy.py");
     let out = input.with_file_name("rasterizer_bench_numpy_out.safetensors");
-    let res = std::process::Command::new(python)
+    // cargo bench runs in policy/: a relative path is read from the workspace root, where the
+    // docs' commands are typed.
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = if Path::new(python).is_relative() && python.contains('/') { root.join(python) } else { PathBuf::from(python) };
+    let res = std::process::Command::new(&python)
         .arg(&script)
         .arg(input)
         .arg("--out")
         .arg(&out)
         .arg("--iters")
         .arg(iters.to_string())
-        .output()?;
+        .output()
+        .map_err(|e| anyhow::anyhow!("RASTER_BENCH_PYTHON={}: {e}; set it to a python with numpy, e.g. .venv/reference/bin/python", python.display()))?;
     anyhow::ensure!(res.status.success(), "{} failed: {}", script.display(), String::from_utf8_lossy(&res.stderr));
     let stdout = String::from_utf8_lossy(&res.stdout);
     for line in stdout.lines() {
