@@ -69,13 +69,18 @@ fn rerun_failures_keeps_failed_episodes_only() {
     assert_eq!(records(&solved)[0]["success"], true);
     assert_eq!(std::fs::read_dir(solved.join("recordings")).unwrap().count(), 0, "a success leaves nothing behind");
 
-    // The same task from its own init state fails with the zero policy: kept, by default.
+    // The same task from its own init states fails with the zero policy: kept, by default,
+    // within the per-task budget: the lowest init states, whichever worker finishes first.
     let failed = tmp.path().join("failed");
     let mut args = ARGS.to_vec();
-    args.extend(["--out", failed.to_str().unwrap()]);
+    args[5] = "3"; // --trials
+    args[7] = "2"; // --workers
+    args.extend(["--rerun-max", "2", "--out", failed.to_str().unwrap()]);
     eval_ok(&args);
-    assert_eq!(records(&failed)[0]["success"], false);
-    assert!(failed.join("recordings/libero-spatial_task00_init00.rrd").exists());
+    assert!(records(&failed).iter().all(|r| r["success"] == false));
+    let mut kept: Vec<String> = std::fs::read_dir(failed.join("recordings")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    kept.sort();
+    assert_eq!(kept, ["libero-spatial_task00_init00.rrd", "libero-spatial_task00_init01.rrd"]);
 }
 
 #[test]

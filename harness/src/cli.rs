@@ -9,7 +9,7 @@ use geopredict_envs::pyenv::Stack;
 
 use crate::orchestrator::{ExpertSettings, FaultPolicy};
 use crate::protocol::{resolve_suites, Protocol, Suite};
-use crate::recording::KeepRecordings;
+use crate::recording::{KeepMax, KeepRecordings};
 
 #[derive(Debug, Parser)]
 #[command(name = "geopredict-eval", version, about = "Simulation-in-the-loop evaluation of GeoPredict / pi0 policies on LIBERO")]
@@ -149,9 +149,17 @@ pub struct RunArgs {
     /// streamed (whether it fails is not known while it runs).
     #[arg(long, value_name = "URL")]
     pub rerun_connect: Option<String>,
+    /// Recordings kept per task (a count or `all`): those of the lowest init states among
+    /// the episodes `--rerun` keeps, whatever the order episodes finish in. The default 3 keeps
+    /// a failing policy on all 40 LIBERO tasks to 120 recordings, not one per failed episode.
+    #[arg(long, value_parser = crate::recording::parse_keep_max, default_value = "3")]
+    pub rerun_max: KeepMax,
     /// mp4 per episode in <out>/videos/ (cameras side by side, 20 fps): `off`, `failures`, `all`.
     #[arg(long, value_enum, default_value = "off")]
     pub video: KeepRecordings,
+    /// Videos kept per task (a count or `all`), chosen as for `--rerun-max`.
+    #[arg(long, value_parser = crate::recording::parse_keep_max, default_value = "3")]
+    pub video_max: KeepMax,
     /// GeoPredict: also decode the predicted Gaussians at each replan and render every camera's
     /// predicted depth into the recordings (costs a render per camera; actions are unchanged).
     #[arg(long)]
@@ -247,7 +255,9 @@ pub struct RunSpec {
     pub stack: Stack,
     pub rerun: KeepRecordings,
     pub rerun_connect: Option<String>,
+    pub rerun_max: Option<usize>,
     pub video: KeepRecordings,
+    pub video_max: Option<usize>,
     pub predicted_depth: bool,
     pub out: PathBuf,
     /// With `--policy expert`.
@@ -357,7 +367,9 @@ impl RunArgs {
             stack: self.stack,
             rerun: if self.rerun_connect.is_some() && self.rerun == KeepRecordings::Failures { KeepRecordings::All } else { self.rerun },
             rerun_connect: self.rerun_connect.clone(),
+            rerun_max: self.rerun_max.0,
             video: self.video,
+            video_max: self.video_max.0,
             predicted_depth: self.predicted_depth,
             out,
             expert,

@@ -20,7 +20,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::dataset::DatasetWriter;
 use crate::protocol::{Protocol, Suite};
-use crate::recording::{episode_file_stem, Recorder, RecorderMsg};
+use crate::recording::{Recorder, RecorderMsg};
 use crate::records::{EpisodeRecord, FailureKind, RunDir};
 use crate::transform::policy_observation;
 use crate::workers::{Event, WorkerPool};
@@ -356,7 +356,9 @@ impl Orchestrator<'_> {
                 if let Some(r) = self.recorder {
                     r.send(RecorderMsg::Start {
                         id: ep.rec_id,
-                        stem: episode_file_stem(&ep.plan.suite, ep.plan.env.task_index, ep.plan.init_state_index),
+                        suite: ep.plan.suite.clone(),
+                        task_index: ep.plan.env.task_index,
+                        init_state_index: ep.plan.init_state_index,
                         description: describe_episode(&ep.plan, &s.task),
                     });
                     r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(s.obs.clone()), executed: None, phase: None });

@@ -1,6 +1,10 @@
 //! Per-episode Rerun recordings (`--rerun off|failures|all`) and videos (`--video ...`),
 //! written on their own thread (videos encoded by a Python process per episode) so that
-//! recording never holds up the episode loop.
+//! recording never holds up the episode loop, through a bounded queue (a slow disk slows the
+//! run instead of filling memory). Each task keeps at most `--rerun-max` recordings and
+//! `--video-max` videos (default 3): those of the lowest init states among the episodes that
+//! qualify, so the kept set does not depend on worker count, order or resumes, and an episode
+//! that cannot make the set is not recorded at all.
 //!
 //! Entity tree of one recording (timelines `sim_step`, the policy steps after the wait steps,
 //! and `replan`, the index of the policy call):
@@ -11,7 +15,7 @@
 //! | `world/cameras/{cam}/image` | `Pinhole` (OpenCV axes, RDF) |
 //! | `world/cameras/{cam}/image/rgb`, `.../depth` | `EncodedImage` (upright RGB, JPEG), `DepthImage` (millimetres, `meter` = 1000): the 3D view shows depth as a point cloud |
 //! | `world/keypoints` | `Points3D`: the 8 keypoints (7 arm joints + end effector) |
-//! | `world/keypoints/trajectories` | `LineStrips3D`: each keypoint's path so far |
+//! | `world/keypoints/trajectories` | `LineStrips3D`: each keypoint's path over the last `TRAIL_STEPS` steps (the whole path once, at the end) |
 //! | `policy/input/{key}` | `Image`: what the policy was fed at each replan |
 //! | `policy/chunk` | `Tensor` `[horizon, 7]`: the action chunk of each replan |
 //! | `world/predictions/tracks` | `LineStrips3D`: the policy's predicted future track of each keypoint (GeoPredict) |
@@ -26,7 +30,8 @@ use std::collections::HashMap;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
-use std::sync::mpsc::{channel, Receiver, Sender};
+use std::collections::BTreeSet;
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
@@ -60,6 +65,29 @@ pub struct RecordingConfig {
     pub python: PathBuf,
     /// Stream every recorded episode to this viewer (gRPC URL) instead of writing .rrd files.
     pub connect: Option<String>,
+    /// Recordings / videos kept per task (None: all).
+    pub rerun_max: Option<usize>,
+    pub video_max: Option<usize>,
+}
+
+/// Messages the recorder may fall behind by before `send` blocks (each step carries the
+/// cameras: ~1 MB at 256 px).
+const QUEUE_CAPACITY: usize = 64;
+
+/// Steps of each keypoint's trail shown at a time (5 s at LIBERO's 20 Hz): logging the whole
+/// path at every step would grow a recording with the square of the episode length.
+const TRAIL_STEPS: usize = 100;
+
+/// `--rerun-max` / `--video-max`: files kept per task, `None` for `all`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct KeepMax(pub Option<usize>);
+
+/// Parses a count or `all`.
+pub fn parse_keep_max(s: &str) -> std::result::Result<KeepMax, String> {
+    match s {
+        "all" => Ok(KeepMax(None)),
+        n => n.parse().map(|n| KeepMax(Some(n))).map_err(|_| format!("{n:?} is not a count or `all`")),
+    }
 }
 
 impl RecordingConfig {
@@ -80,13 +108,62 @@ const KEYPOINT_LABELS: [&str; 8] = ["joint1", "joint2", "joint3", "joint4", "joi
 
 /// The name shared by one episode's files: `<suite>_task<TT>_init<II>`, unique in a run folder.
 pub fn episode_file_stem(suite: &str, task_index: usize, init_state_index: usize) -> String {
-    format!("{suite}_task{task_index:02}_init{init_state_index:02}")
+    format!("{}_init{init_state_index:02}", task_file_prefix(suite, task_index))
+}
+
+fn task_file_prefix(suite: &str, task_index: usize) -> String {
+    format!("{suite}_task{task_index:02}")
+}
+
+/// Which episodes of each task keep a file of one kind (recording or video): the
+/// `max` lowest init states among those that qualified.
+struct Budget {
+    max: Option<usize>,
+    dir: PathBuf,
+    ext: &'static str,
+    kept: HashMap<String, BTreeSet<usize>>,
+}
+
+impl Budget {
+    /// Reads what a resumed folder already keeps.
+    fn new(max: Option<usize>, dir: PathBuf, ext: &'static str) -> Self {
+        let mut kept: HashMap<String, BTreeSet<usize>> = HashMap::new();
+        for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let Some(stem) = name.strip_suffix(ext) else { continue };
+            if let Some((task, init)) = stem.rsplit_once("_init").and_then(|(t, i)| Some((t, i.parse::<usize>().ok()?))) {
+                kept.entry(task.to_string()).or_default().insert(init);
+            }
+        }
+        Budget { max, dir, ext, kept }
+    }
+
+    /// Whether an episode could still make its task's set (if not, it is not recorded).
+    fn may_keep(&self, task: &str, init: usize) -> bool {
+        match (self.max, self.kept.get(task)) {
+            (Some(0), _) => false,
+            (None, _) | (_, None) => true,
+            (Some(max), Some(k)) => k.len() < max || k.last().is_some_and(|&last| init < last),
+        }
+    }
+
+    /// Adds a kept episode and deletes the files that fell out of the set.
+    fn keep(&mut self, task: &str, init: usize) -> Result<()> {
+        let k = self.kept.entry(task.to_string()).or_default();
+        k.insert(init);
+        while self.max.is_some_and(|m| k.len() > m) {
+            let last = k.pop_last().expect("over a positive count");
+            let path = self.dir.join(format!("{task}_init{last:02}{}", self.ext));
+            std::fs::remove_file(&path).with_context(|| format!("removing {} (over the per-task budget)", path.display()))?;
+        }
+        Ok(())
+    }
 }
 
 /// What the recorder thread is told. Episodes are told apart by an id the orchestrator picks.
 pub enum RecorderMsg {
-    /// `stem`: see [`episode_file_stem`].
-    Start { id: u64, stem: String, description: String },
+    /// Files are named by [`episode_file_stem`] of these.
+    Start { id: u64, suite: String, task_index: usize, init_state_index: usize, description: String },
     /// The observation after `sim_step` policy steps, and the action that led to it.
     /// `phase`: the scripted expert's plan phase that chose the action (expert runs only).
     Step { id: u64, sim_step: i64, obs: Box<Observation>, executed: Option<Vec<f32>>, phase: Option<String> },
@@ -97,7 +174,7 @@ pub enum RecorderMsg {
 }
 
 pub struct Recorder {
-    tx: Sender<RecorderMsg>,
+    tx: SyncSender<RecorderMsg>,
     thread: JoinHandle<Result<()>>,
 }
 
@@ -109,7 +186,7 @@ impl Recorder {
                 std::fs::create_dir_all(run_dir.join(dir))?;
             }
         }
-        let (tx, rx) = channel();
+        let (tx, rx) = sync_channel(QUEUE_CAPACITY);
         let run_dir = run_dir.to_path_buf();
         let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || record_loop(&cfg, &run_dir, rx))?;
         Ok(Self { tx, thread })
@@ -129,6 +206,8 @@ impl Recorder {
 
 /// An episode being recorded: its Rerun stream and/or its video encoder.
 struct Open {
+    task: String,
+    init: usize,
     rrd: Option<Rrd>,
     video: Option<Video>,
 }
@@ -154,10 +233,15 @@ struct Video {
 
 fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>) -> Result<()> {
     let mut open: HashMap<u64, Open> = HashMap::new();
+    // A viewer gets every episode; files are budgeted.
+    let rrd_max = if cfg.connect.is_some() { None } else { cfg.rerun_max };
+    let mut rrd_budget = Budget::new(rrd_max, run_dir.join(RECORDINGS_DIR), ".rrd");
+    let mut video_budget = Budget::new(cfg.video_max, run_dir.join(VIDEOS_DIR), ".mp4");
     for msg in rx {
         match msg {
-            RecorderMsg::Start { id, stem, description } => {
-                let rrd = if cfg.rerun == KeepRecordings::Off {
+            RecorderMsg::Start { id, suite, task_index, init_state_index, description } => {
+                let (task, stem) = (task_file_prefix(&suite, task_index), episode_file_stem(&suite, task_index, init_state_index));
+                let rrd = if cfg.rerun == KeepRecordings::Off || !rrd_budget.may_keep(&task, init_state_index) {
                     None
                 } else {
                     let builder = rerun::RecordingStreamBuilder::new("geopredict-eval").recording_name(stem.as_str());
@@ -177,9 +261,11 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                     rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description))?;
                     Some(Rrd { rec, files, trajectories: vec![Vec::new(); 8], replan: 0, last_depth: HashMap::new() })
                 };
-                let video = (cfg.video != KeepRecordings::Off)
+                let video = (cfg.video != KeepRecordings::Off && video_budget.may_keep(&task, init_state_index))
                     .then(|| Video::pending(run_dir.join(VIDEOS_DIR).join(format!("{stem}.mp4"))));
-                open.insert(id, Open { rrd, video });
+                if rrd.is_some() || video.is_some() {
+                    open.insert(id, Open { task, init: init_state_index, rrd, video });
+                }
             }
             RecorderMsg::Step { id, sim_step, obs, executed, phase } => {
                 let Some(o) = open.get_mut(&id) else { continue };
@@ -222,10 +308,20 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
             RecorderMsg::Finish { id, outcome, success } => {
                 if let Some(o) = open.remove(&id) {
                     if let Some(r) = &o.rrd {
+                        r.rec.log("world/keypoints/trajectories", &rerun::LineStrips3D::new(r.trajectories.clone()))?;
                         r.rec.log("episode/outcome", &rerun::TextDocument::new(outcome))?;
                         r.rec.log("episode/success", &rerun::Scalars::new([if success { 1.0 } else { 0.0 }]))?;
                     }
-                    close(o, keeps(cfg.rerun, success), keeps(cfg.video, success))?;
+                    let keep_rrd = o.rrd.is_some() && keeps(cfg.rerun, success);
+                    let keep_video = o.video.is_some() && keeps(cfg.video, success);
+                    let (task, init) = (o.task.clone(), o.init);
+                    close(o, keep_rrd, keep_video)?;
+                    if keep_rrd && cfg.connect.is_none() {
+                        rrd_budget.keep(&task, init)?;
+                    }
+                    if keep_video {
+                        video_budget.keep(&task, init)?;
+                    }
                 }
             }
             RecorderMsg::Discard { id } => {
@@ -320,7 +416,8 @@ fn log_observation(o: &mut Rrd, obs: &Observation) -> Result<()> {
         trail.push(*p);
     }
     o.rec.log("world/keypoints", &rerun::Points3D::new(points).with_labels(KEYPOINT_LABELS).with_radii([0.01]))?;
-    o.rec.log("world/keypoints/trajectories", &rerun::LineStrips3D::new(o.trajectories.clone()))?;
+    let recent: Vec<Vec<[f32; 3]>> = o.trajectories.iter().map(|t| t[t.len().saturating_sub(TRAIL_STEPS)..].to_vec()).collect();
+    o.rec.log("world/keypoints/trajectories", &rerun::LineStrips3D::new(recent))?;
     Ok(())
 }
 
@@ -381,4 +478,50 @@ fn jpeg(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
         .encode(rgb, w, h, image::ExtendedColorType::Rgb8)
         .context("encoding a camera frame as JPEG")?;
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Plays episodes of one task finishing in `order` (each kept), creating the file the
+    /// recorder would, and returns the init states whose files remain.
+    fn play(dir: &Path, max: Option<usize>, order: &[usize]) -> Vec<usize> {
+        let mut b = Budget::new(max, dir.to_path_buf(), ".rrd");
+        for &init in order {
+            if b.may_keep("s_task00", init) {
+                std::fs::write(dir.join(format!("{}.rrd", episode_file_stem("s", 0, init))), b"x").unwrap();
+                b.keep("s_task00", init).unwrap();
+            }
+        }
+        let mut left: Vec<usize> = std::fs::read_dir(dir)
+            .unwrap()
+            .flatten()
+            .filter_map(|e| e.file_name().to_string_lossy().strip_prefix("s_task00_init")?.strip_suffix(".rrd")?.parse().ok())
+            .collect();
+        left.sort();
+        left
+    }
+
+    #[test]
+    fn the_budget_keeps_the_lowest_init_states_whatever_the_order_and_across_resumes() {
+        for order in [vec![0, 1, 2, 3, 4, 5], vec![5, 3, 4, 1, 0, 2], vec![2, 5, 4, 0, 3, 1]] {
+            let dir = tempfile::tempdir().unwrap();
+            assert_eq!(play(dir.path(), Some(3), &order), [0, 1, 2], "{order:?}");
+        }
+        // Resumed: files of the first run count, later ones replace them only when lower.
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(play(dir.path(), Some(2), &[7, 9]), [7, 9]);
+        assert_eq!(play(dir.path(), Some(2), &[12, 3]), [3, 7]);
+        let b = Budget::new(Some(2), dir.path().to_path_buf(), ".rrd");
+        assert!(!b.may_keep("s_task00", 8) && b.may_keep("s_task00", 6) && b.may_keep("s_task01", 40));
+        // `all` keeps everything, 0 nothing.
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(play(dir.path(), None, &[4, 2, 9]), [2, 4, 9]);
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(play(dir.path(), Some(0), &[4, 2]), Vec::<usize>::new());
+        assert_eq!(parse_keep_max("all"), Ok(KeepMax(None)));
+        assert_eq!(parse_keep_max("5"), Ok(KeepMax(Some(5))));
+        assert!(parse_keep_max("many").is_err());
+    }
 }

@@ -221,7 +221,17 @@ fn lock_folder(dir: &Path) -> Result<File> {
     let path = dir.join(LOCK_FILE);
     let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path)
         .with_context(|| format!("cannot open {}", path.display()))?;
-    match file.try_lock() {
+    // A moment's grace: a child spawned by another thread between fork and exec holds a copy
+    // of the descriptor (and so the lock) for that long.
+    let mut attempt = file.try_lock();
+    for _ in 0..20 {
+        if !matches!(attempt, Err(fs::TryLockError::WouldBlock)) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        attempt = file.try_lock();
+    }
+    match attempt {
         Ok(()) => {}
         Err(fs::TryLockError::WouldBlock) => {
             let holder = fs::read_to_string(&path).unwrap_or_default();

@@ -146,7 +146,14 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         None
     };
     let python = pyenv::ensure(spec.stack).context("preparing the Python environment")?;
-    let recording = RecordingConfig { rerun: spec.rerun, video: spec.video, python: python.python(), connect: spec.rerun_connect.clone() };
+    let recording = RecordingConfig {
+        rerun: spec.rerun,
+        video: spec.video,
+        python: python.python(),
+        connect: spec.rerun_connect.clone(),
+        rerun_max: spec.rerun_max,
+        video_max: spec.video_max,
+    };
     let recorder = if recording.any() { Some(Recorder::spawn(recording, &run_dir.dir)?) } else { None };
     let actor = match (policy.as_mut(), spec.expert) {
         (Some(p), _) => Actor::Policy(p.as_mut()),
