@@ -209,3 +209,41 @@ fn a_second_run_into_a_folder_being_written_is_refused() {
     first.kill().unwrap();
     first.wait().unwrap();
 }
+
+/// Runs the command until `kill` stops it mid-run (after its first record), then reruns it to
+/// the end; returns the final records, sorted.
+fn interrupted_then_resumed(args: &[String], signal: i32) -> Vec<Value> {
+    let out = std::path::PathBuf::from(args.last().unwrap());
+    let mut child = Command::new(common::bin()).args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let t0 = Instant::now();
+    while std::fs::read_to_string(out.join("episodes.jsonl")).map_or(0, |t| t.lines().count()) == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no episode finished");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // SAFETY: kill(2) of our own child.
+    unsafe { libc::kill(child.id() as i32, signal) };
+    child.wait().unwrap();
+    let first = records(&out).len();
+    assert!((1..4).contains(&first), "stopped mid-run: {first} records");
+    eval_ok(&strs(args));
+    let mut recs: Vec<Value> = records(&out).iter().map(without_timing).collect();
+    recs.sort_by_key(|r| r["init_state_index"].as_u64());
+    recs
+}
+
+#[test]
+fn a_run_stopped_by_sigint_or_sigkill_resumes_to_the_records_of_an_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut calm = run_args(&tmp.path().join("calm"), 2, 4);
+    calm[9] = "15".into();
+    eval_ok(&strs(&calm));
+    let mut expected: Vec<Value> = records(&tmp.path().join("calm")).iter().map(without_timing).collect();
+    expected.sort_by_key(|r| r["init_state_index"].as_u64());
+    for (name, signal) in [("int", libc::SIGINT), ("kill", libc::SIGKILL)] {
+        let mut args = run_args(&tmp.path().join(name), 2, 4);
+        args[9] = "15".into();
+        let got = interrupted_then_resumed(&args, signal);
+        assert_eq!(got.len(), 4, "{name}: no episode lost or duplicated");
+        assert_eq!(got, expected, "{name}");
+    }
+}

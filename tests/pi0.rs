@@ -125,3 +125,28 @@ fn geopredict_checkpoint_drives_libero_and_records_its_predictions() {
         assert!(printed.contains(column), "{column} in the recording");
     }
 }
+
+#[test]
+fn pi0_with_sampling_noise_gives_the_same_records_on_one_or_two_workers() {
+    // Two workers batch two observations into one policy call, one worker never does: the
+    // noise is seeded per episode and replan, and a batch row must not depend on its batch.
+    let tmp = tempfile::tempdir().unwrap();
+    let golden = golden_dir();
+    let tok = tmp.path().join("tokenizer.model");
+    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    let run = |workers: &str| {
+        let out = tmp.path().join(format!("w{workers}"));
+        let args = ["--suite", "libero-object", "--tasks", "0", "--trials", "2", "--workers", workers, "--max-steps", "10"];
+        let mut args = args.to_vec();
+        args.extend(["--policy", "pi0", "--checkpoint", golden.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap()]);
+        args.extend(["--rerun", "off", "--out", out.to_str().unwrap()]);
+        eval_ok(&args);
+        let mut recs = records(&out);
+        recs.sort_by_key(|r| r["init_state_index"].as_u64());
+        recs.iter().map(|r| common::without_timing(r)).collect::<Vec<_>>()
+    };
+    let (one, two) = (run("1"), run("2"));
+    assert_eq!(one.len(), 2);
+    assert_eq!(one, two);
+    assert_ne!(one[0]["final_eef_pos"], one[1]["final_eef_pos"]);
+}
