@@ -5,7 +5,7 @@
 # intervals beside the paper's RoboCasa numbers). Every step resumes when rerun.
 #
 #   scripts/ablation.sh DATA [TASKS] [FIRST_TRIAL] [TRIALS]
-#   scripts/ablation.sh results/datasets/libero-object-t0 0 40 10
+#   scripts/ablation.sh results/datasets/libero-object-t0-256 0 40 10
 #
 # Cost here (2-core CPU): ~75 min of training per column at the small config's 2000 steps,
 # ~10 min of evaluation per column for 10 episodes.
