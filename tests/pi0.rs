@@ -54,7 +54,15 @@ fn pi0_drives_a_closed_loop_libero_episode() {
     let pi0_dir = tmp.path().join("pi0");
     let mut args = common_args.to_vec();
     args.extend(["--policy", "pi0", "--checkpoint", golden, "--tokenizer", tok.to_str().unwrap()]);
-    args.extend(["--out", pi0_dir.to_str().unwrap()]);
+    let unnormalised = tmp.path().join("unnormalised");
+    let mut refused = args.clone();
+    refused.extend(["--out", unnormalised.to_str().unwrap()]);
+    let out = eval(&refused);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8(out.stderr).unwrap().contains("no norm_stats.json"), "the golden weights have no stats");
+    assert!(!unnormalised.exists());
+    // The golden test weights have no norm stats: run them as they are, on purpose.
+    args.extend(["--no-normalize", "--out", pi0_dir.to_str().unwrap()]);
     eval_ok(&args);
     let rec = &records(&pi0_dir)[0];
     assert_eq!(rec["steps"], 10);
@@ -93,7 +101,7 @@ fn geopredict_checkpoint_drives_libero_and_records_its_predictions() {
     let tok = tmp.path().join("tokenizer.model");
     std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
     let tok = tok.to_str().unwrap();
-    let common_args = ["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10", "--tokenizer", tok];
+    let common_args = ["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10", "--tokenizer", tok, "--no-normalize"];
 
     // Each checkpoint kind is refused under the other policy name, before anything is written.
     for (policy, ckpt, says) in [("pi0", geo, "use --policy geopredict"), ("geopredict", golden, "no `geopredict` section")] {
@@ -138,7 +146,7 @@ fn pi0_with_sampling_noise_gives_the_same_records_on_one_or_two_workers() {
         let out = tmp.path().join(format!("w{workers}"));
         let args = ["--suite", "libero-object", "--tasks", "0", "--trials", "2", "--workers", workers, "--max-steps", "10"];
         let mut args = args.to_vec();
-        args.extend(["--policy", "pi0", "--checkpoint", golden.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap()]);
+        args.extend(["--policy", "pi0", "--checkpoint", golden.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap(), "--no-normalize"]);
         args.extend(["--rerun", "off", "--out", out.to_str().unwrap()]);
         eval_ok(&args);
         let mut recs = records(&out);

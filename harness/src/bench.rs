@@ -147,6 +147,7 @@ fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> R
         no_render: false,
         checkpoint: None,
         tokenizer: None,
+        no_normalize: false,
         protocol: "openpi".into(),
         max_steps: Some(args.steps),
         seed: None,

@@ -118,6 +118,10 @@ pub struct RunArgs {
     /// norm_stats.json).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// Run a checkpoint that has no norm_stats.json: states go in and actions come out
+    /// unnormalised (test weights; a trained policy without its stats acts wrongly).
+    #[arg(long)]
+    pub no_normalize: bool,
     /// SentencePiece tokenizer for `--policy pi0` when the checkpoint folder has none
     /// (openpi: PaliGemma's `paligemma_tokenizer.model`).
     #[arg(long)]
@@ -249,6 +253,7 @@ pub struct RunSpec {
     pub policy: String,
     pub checkpoint: Option<PathBuf>,
     pub tokenizer: Option<PathBuf>,
+    pub no_normalize: bool,
     /// With CLI overrides applied, so its hash covers them.
     pub protocol: Protocol,
     pub init_states: Option<PathBuf>,
@@ -321,6 +326,9 @@ impl RunArgs {
         if (policy == "pi0" || policy == "geopredict") && self.checkpoint.is_none() {
             bail!("--policy {policy} needs --checkpoint DIR (config.json + safetensors)");
         }
+        if self.no_normalize && self.checkpoint.is_none() {
+            bail!("--no-normalize is for --policy pi0|geopredict checkpoints without norm_stats.json");
+        }
         let expert = (policy == "expert").then_some(ExpertSettings { noise_std: self.expert_noise, randomize: self.expert_randomize });
         if expert.is_none() && (self.expert_noise != 0.0 || self.expert_randomize) {
             bail!("--expert-noise and --expert-randomize need --policy expert");
@@ -362,6 +370,7 @@ impl RunArgs {
             policy,
             checkpoint: self.checkpoint.clone(),
             tokenizer: self.tokenizer.clone(),
+            no_normalize: self.no_normalize,
             protocol,
             init_states: self.init_states.clone(),
             stack: self.stack,

@@ -48,6 +48,14 @@ pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
                 ("pi0", true) => bail!("{} is a GeoPredict checkpoint (config.json has a `geopredict` section); use --policy geopredict", dir.display()),
                 _ => {}
             }
+            match (policy.norm_stats.is_some(), spec.no_normalize) {
+                (false, false) => bail!(
+                    "{} has no norm_stats.json: the policy's actions would come out unnormalised; add the stats it was trained with (openpi's norm_stats.json format), or pass --no-normalize for test weights",
+                    dir.display()
+                ),
+                (true, true) => bail!("{} has norm_stats.json: drop --no-normalize", dir.display()),
+                _ => {}
+            }
             policy.predict_depth = spec.predicted_depth;
             Ok(Box::new(policy))
         }
