@@ -35,7 +35,7 @@ fn first_observation() -> Observation {
     loop {
         match pool.recv_timeout(Duration::from_secs(300)).expect("worker answered within 5 minutes") {
             Event::Message { msg: FromWorker::Hello(_), .. } if !sent => {
-                pool.send(0, &ToWorker::Reset(reset.clone())).unwrap();
+                pool.send(0, &ToWorker::Reset(reset.clone()));
                 sent = true;
             }
             Event::Message { msg: FromWorker::EpisodeStarted(s), .. } => {
