@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::{eval, eval_ok, records, without_timing};
+use common::{eval, eval_ok, records, without_timing, worker_pids};
 use serde_json::Value;
 
 const INSTRUCTION: &str = "pick up the black bowl between the plate and the ramekin and place it on the plate";
@@ -100,21 +100,6 @@ fn the_same_episodes_give_identical_records_whatever_the_worker_count() {
     assert_ne!(ra[0]["final_eef_pos"], ra[1]["final_eef_pos"]);
 }
 
-/// Pids of the running `geopredict-eval worker` processes whose parent is `parent`.
-fn worker_pids(parent: u32) -> Vec<i32> {
-    let mut pids = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-        // stat: "pid (comm) state ppid ..."; comm may hold spaces, so split after the ')'.
-        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
-        if ppid == Some(parent) && cmdline.split(|&b| b == 0).any(|a| a == b"worker") {
-            pids.push(pid);
-        }
-    }
-    pids
-}
 
 #[test]
 fn a_worker_killed_mid_episode_is_replaced_and_the_episode_rerun() {

@@ -7,7 +7,7 @@ mod common;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{eval, eval_ok, records, without_timing};
+use common::{eval, eval_ok, records, without_timing, worker_pids};
 use serde_json::Value;
 
 /// libero_spatial task 0, init states 0..trials, 20 policy steps (zero policy).
@@ -21,21 +21,6 @@ fn strs(v: &[String]) -> Vec<&str> {
     v.iter().map(String::as_str).collect()
 }
 
-/// Pids of the `geopredict-eval worker` processes whose parent is `parent`.
-fn worker_pids(parent: u32) -> Vec<i32> {
-    let mut pids = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
-        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
-        // stat: "pid (comm) state ppid ..."; comm may hold spaces, so split after the ')'.
-        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
-        if ppid == Some(parent) && cmdline.split(|&b| b == 0).any(|a| a == b"worker") {
-            pids.push(pid);
-        }
-    }
-    pids
-}
 
 /// Whether `pid` still runs (a zombie waiting for a reaper does not).
 fn alive(pid: i32) -> bool {

@@ -57,3 +57,19 @@ pub fn python_tool(script: &str, args: &[&str]) -> Output {
 pub fn rerun_cli() -> PathBuf {
     pyenv::ensure_viewer().expect("installing the viewer tools").join("bin").join("rerun")
 }
+
+/// Pids of the running `geopredict-eval worker` processes whose parent is `parent`.
+pub fn worker_pids(parent: u32) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        // stat: "pid (comm) state ppid ..."; comm may hold spaces, so split after the ')'.
+        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+        if ppid == Some(parent) && cmdline.split(|&b| b == 0).any(|a| a == b"worker") {
+            pids.push(pid);
+        }
+    }
+    pids
+}
