@@ -44,14 +44,19 @@ pub fn canonical_name(raw: &str) -> Option<String> {
     (name != EXPERT_LM_HEAD).then_some(name)
 }
 
+/// A training checkpoint's optimiser state (AdamW moments and step), beside its weights.
+pub const TRAIN_STATE_FILE: &str = "train_state.safetensors";
+
 /// The `*.safetensors` files of a checkpoint directory, sorted (sharded checkpoints); golden
-/// input/output files (`*_io.safetensors`) are not weights and are skipped.
+/// input/output files (`*_io.safetensors`) and a training checkpoint's optimiser state are not
+/// weights and are skipped.
 pub fn safetensors_files(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .map_err(|e| anyhow::anyhow!("reading checkpoint dir {}: {e}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
         .filter(|p| !p.to_string_lossy().ends_with("_io.safetensors"))
+        .filter(|p| p.file_name().is_some_and(|n| n != TRAIN_STATE_FILE))
         .collect();
     files.sort();
     anyhow::ensure!(!files.is_empty(), "no *.safetensors file in {}", dir.display());
@@ -143,6 +148,18 @@ impl SimpleBackend for Weights {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn weights_files_skip_golden_io_and_optimiser_state() {
+        let dir = std::env::temp_dir().join(format!("gpe-ckpt-files-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for f in ["model-00002.safetensors", "model-00001.safetensors", TRAIN_STATE_FILE, "pi0_io.safetensors", "config.json"] {
+            std::fs::write(dir.join(f), b"").unwrap();
+        }
+        let names: Vec<String> = safetensors_files(&dir).unwrap().iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(names, ["model-00001.safetensors", "model-00002.safetensors"]);
+    }
 
     #[test]
     fn all_layouts_map_to_the_canonical_names() {

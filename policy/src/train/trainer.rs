@@ -93,7 +93,7 @@ pub struct Trainer {
     vars: Vec<Var>,
 }
 
-const STATE_FILE: &str = "train_state.safetensors";
+use crate::checkpoint::TRAIN_STATE_FILE as STATE_FILE;
 const MODEL_FILE: &str = "model.safetensors";
 
 impl Trainer {
