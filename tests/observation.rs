@@ -3,49 +3,16 @@
 
 mod common;
 
-use std::time::Duration;
-
-use geopredict_envs::messages::{CameraObs, EnvSpec, FromWorker, Observation, ResetRequest, ToWorker};
-use geopredict_harness::protocol::Protocol;
-use geopredict_harness::workers::{Event, WorkerPool};
+use geopredict_envs::messages::{CameraObs, Observation};
+use geopredict_harness::orchestrator::{plan_episodes, reset_request};
+use geopredict_harness::protocol::{resolve_suites, Protocol};
 
 /// Observation after openpi's reset and wait steps on libero_spatial task 0, init state 0.
 fn first_observation() -> Observation {
     let protocol = Protocol::load("openpi").unwrap();
-    let tmp = tempfile::tempdir().unwrap();
-    let mut pool = WorkerPool::spawn_exe(&common::bin(), 1, &common::python(), tmp.path()).unwrap();
-    let reset = ResetRequest {
-        env: EnvSpec {
-            benchmark: "libero_spatial".into(),
-            task_index: 0,
-            render_size: protocol.render_size,
-            cameras: protocol.cameras.clone(),
-            hard_reset: protocol.hard_reset,
-            fast_render: protocol.fast_render,
-            init_states_file: None,
-        },
-        init_state_index: 0,
-        seed: protocol.seed,
-        reset_sim_data: protocol.reset_sim_data,
-        wait_steps: protocol.wait_steps,
-        wait_action: protocol.wait_action.clone(),
-        expert: None,
-    };
-    let mut sent = false;
-    loop {
-        match pool.recv_timeout(Duration::from_secs(300)).expect("worker answered within 5 minutes") {
-            Event::Message { msg: FromWorker::Hello(_), .. } if !sent => {
-                pool.send(0, &ToWorker::Reset(reset.clone()));
-                sent = true;
-            }
-            Event::Message { msg: FromWorker::EpisodeStarted(s), .. } => {
-                pool.shutdown();
-                return s.obs;
-            }
-            Event::Message { msg, .. } => panic!("unexpected {msg:?}"),
-            Event::Lost { reason, .. } => panic!("worker lost: {reason}: {}", std::fs::read_to_string(pool.log_path(0)).unwrap_or_default()),
-        }
-    }
+    let suites = resolve_suites("libero-spatial").unwrap();
+    let plan = plan_episodes(&protocol, &suites, Some(&[0]), 0..1, None).unwrap();
+    common::reset_observations(&[reset_request(&protocol, &plan[0], None)]).remove(0)
 }
 
 fn depth_at(cam: &CameraObs, row: usize, col: usize) -> f64 {

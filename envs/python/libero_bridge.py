@@ -143,7 +143,11 @@ class LiberoTaskEnv:
     def num_init_states(self):
         return int(self.init_states.shape[0])
 
-    def reset(self, init_state_index, seed, reset_sim_data):
+    def reset(self, init_state_index, seed, reset_sim_data, fixtures=()):
+        """`fixtures`: (root body, [x y z qw qx qy qz]) pairs set in the model after the reset and
+        before the init state, which sets every joint but no fixture (the protocol's table of
+        where a reference harness's episode sequence puts them). They are written as LIBERO's
+        own `_reset_internal` places fixtures: model.body_pos/body_quat, nothing recomputed."""
         if not 0 <= init_state_index < self.num_init_states():
             raise ValueError(f"init state {init_state_index} out of range (0..{self.num_init_states() - 1})")
         np.random.seed(seed)
@@ -158,6 +162,15 @@ class LiberoTaskEnv:
             for robot in self.env.env.robots:
                 if hasattr(robot.gripper, "current_action"):
                     robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+        model = self.env.sim.model
+        for body, pose in fixtures:
+            try:
+                i = model.body_name2id(body)
+            except ValueError:
+                raise ValueError(f"fixture body {body!r} is not in {self.task_name}: the fixture table "
+                                 "was made for another task list; regenerate it") from None
+            model.body_pos[i] = pose[:3]
+            model.body_quat[i] = pose[3:]
         self.obs = self.env.set_init_state(self.init_states[init_state_index])
         self.expert = None
 

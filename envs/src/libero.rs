@@ -10,7 +10,7 @@ use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArray
 use pyo3::prelude::*;
 use pyo3::types::{PyList, PyModule};
 
-use crate::messages::{CameraObs, EnvSpec, ExpertSpec, ExpertStep, Observation, TaskInfo};
+use crate::messages::{CameraObs, EnvSpec, ExpertSpec, ExpertStep, FixturePose, Observation, TaskInfo};
 use crate::pyenv::PythonEnv;
 
 const BRIDGE_SOURCE: &str = include_str!("../python/libero_bridge.py");
@@ -77,9 +77,11 @@ impl<'py> LiberoEnv<'py> {
         Ok(Self { env, spec: spec.clone(), task })
     }
 
-    pub fn reset(&self, init_state_index: usize, seed: u64, reset_sim_data: bool) -> Result<()> {
+    /// Resets to init state `init_state_index`, with `fixtures` moved where they say first.
+    pub fn reset(&self, init_state_index: usize, seed: u64, reset_sim_data: bool, fixtures: &[FixturePose]) -> Result<()> {
+        let fixtures: Vec<(&str, Vec<f64>)> = fixtures.iter().map(|f| (f.body.as_str(), f.pose.to_vec())).collect();
         self.env
-            .call_method1("reset", (init_state_index, seed, reset_sim_data))
+            .call_method1("reset", (init_state_index, seed, reset_sim_data, fixtures))
             .map_err(|e| py_error(self.env.py(), e))?;
         Ok(())
     }

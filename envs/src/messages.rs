@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 3;
+pub const WORKER_PROTOCOL_VERSION: u32 = 4;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,6 +42,17 @@ pub struct ResetRequest {
     /// Build the privileged scripted expert for this episode (after the wait steps), so that
     /// [`StepActions::Expert`] can drive it.
     pub expert: Option<ExpertSpec>,
+    /// Fixture bodies moved here after the reset, before the init state is set (the protocol's
+    /// fixture table for this init state; empty: where the reset put them).
+    pub fixtures: Vec<FixturePose>,
+}
+
+/// One fixture's root body and where it stands: `model.body_pos` (3) then `model.body_quat`
+/// (w x y z).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FixturePose {
+    pub body: String,
+    pub pose: [f64; 7],
 }
 
 /// Settings of the worker-side scripted expert (`envs/python/libero_expert.py`).

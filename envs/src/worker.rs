@@ -87,7 +87,7 @@ fn reset<'py>(
     req: &ResetRequest,
 ) -> Result<EpisodeStarted> {
     let (e, env_build_s) = env_for(bridge, env, &req.env)?;
-    e.reset(req.init_state_index, req.seed, req.reset_sim_data)?;
+    e.reset(req.init_state_index, req.seed, req.reset_sim_data, &req.fixtures)?;
     for _ in 0..req.wait_steps {
         // openpi ignores `done` while objects settle; so do we.
         e.step(&req.wait_action)?;

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Result};
 use geopredict_envs::messages::{
-    EnvSpec, ExpertSpec, FromWorker, Observation, ResetRequest, StepActions, StepRequest, TaskInfo, ToWorker, WORKER_PROTOCOL_VERSION,
+    EnvSpec, ExpertSpec, FixturePose, FromWorker, Observation, ResetRequest, StepActions, StepRequest, TaskInfo, ToWorker, WORKER_PROTOCOL_VERSION,
 };
 use geopredict_envs::pyenv::PythonEnv;
 use geopredict_policy::Policy;
@@ -87,6 +87,8 @@ pub struct EpisodePlan {
     pub init_state_index: usize,
     pub seed: u64,
     pub max_steps: usize,
+    /// Where the protocol's fixture table puts the fixtures for this init state (or empty).
+    pub fixtures: Vec<FixturePose>,
 }
 
 /// Expands suites × tasks × init states into episodes, in the order the tables list them.
@@ -104,6 +106,7 @@ pub fn plan_episodes(
             None => (0..suite.tasks).collect(),
         };
         let max_steps = protocol.max_steps(&suite.benchmark)?;
+        let fixture_table = protocol.fixture_table(&suite.benchmark)?;
         for &task_index in &task_list {
             let env = EnvSpec {
                 benchmark: suite.benchmark.clone(),
@@ -121,11 +124,29 @@ pub fn plan_episodes(
                     init_state_index,
                     seed: protocol.episode_seed(init_state_index),
                     max_steps,
+                    fixtures: match &fixture_table {
+                        Some(t) => t.poses(task_index, init_state_index)?,
+                        None => Vec::new(),
+                    },
                 });
             }
         }
     }
     Ok(plan)
+}
+
+/// What a worker is sent to start `plan`'s episode under `protocol`.
+pub fn reset_request(protocol: &Protocol, plan: &EpisodePlan, expert: Option<ExpertSpec>) -> ResetRequest {
+    ResetRequest {
+        env: plan.env.clone(),
+        init_state_index: plan.init_state_index,
+        seed: plan.seed,
+        reset_sim_data: protocol.reset_sim_data,
+        wait_steps: protocol.wait_steps,
+        wait_action: protocol.wait_action.clone(),
+        expert,
+        fixtures: plan.fixtures.clone(),
+    }
 }
 
 /// Noise seed of one policy request: a function of the episode and the replan index only, so
@@ -433,19 +454,11 @@ impl Orchestrator<'_> {
     }
 
     fn start(&self, pool: &mut WorkerPool, id: usize, plan: EpisodePlan, infra_retries: u32) -> Running {
-        let req = ResetRequest {
-            env: plan.env.clone(),
-            init_state_index: plan.init_state_index,
-            seed: plan.seed,
-            reset_sim_data: self.protocol.reset_sim_data,
-            wait_steps: self.protocol.wait_steps,
-            wait_action: self.protocol.wait_action.clone(),
-            expert: match &self.actor {
-                Actor::Expert(e) => Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize }),
-                Actor::Policy(_) => None,
-            },
+        let expert = match &self.actor {
+            Actor::Expert(e) => Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize }),
+            Actor::Policy(_) => None,
         };
-        pool.send(id, &ToWorker::Reset(req));
+        pool.send(id, &ToWorker::Reset(reset_request(self.protocol, &plan, expert)));
         let rec_id = self.next_rec_id.get();
         self.next_rec_id.set(rec_id + 1);
         Running {
@@ -704,6 +717,23 @@ mod tests {
         assert_eq!(plan[0].max_steps, 220);
         assert_eq!(plan.last().unwrap().env.benchmark, "libero_10");
         assert_eq!(plan.last().unwrap().max_steps, 520);
+    }
+
+    #[test]
+    fn each_episode_carries_its_init_states_fixtures_to_the_worker() {
+        let openpi = Protocol::load("openpi").unwrap();
+        let table = openpi.fixture_table("libero_goal").unwrap().unwrap();
+        let plan = plan_episodes(&openpi, &resolve_suites("libero-goal").unwrap(), Some(&[2]), 3..5, None).unwrap();
+        for e in &plan {
+            assert_eq!(e.fixtures, table.poses(2, e.init_state_index).unwrap());
+            assert_eq!(reset_request(&openpi, e, None).fixtures, e.fixtures);
+        }
+        assert_ne!(plan[0].fixtures, plan[1].fixtures, "libero_goal's fixtures move between episodes");
+        let fresh = plan_episodes(&Protocol::load("openpi-fresh").unwrap(), &resolve_suites("libero-goal").unwrap(), Some(&[2]), 3..5, None).unwrap();
+        assert!(fresh.iter().all(|e| e.fixtures.is_empty()));
+        // Init states past openpi's 50 have no table entry: refused when the run is planned.
+        let err = plan_episodes(&openpi, &resolve_suites("libero-goal").unwrap(), Some(&[2]), 49..51, None).unwrap_err().to_string();
+        assert!(err.contains("init state 50 of libero_goal task 2 has no openpi fixture placement"), "{err}");
     }
 
     #[test]

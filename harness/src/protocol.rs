@@ -6,14 +6,24 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
+use geopredict_envs::messages::FixturePose;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 /// Built-in protocols, compiled in so the binary does not depend on the working directory.
-const BUILTIN_PROTOCOLS: [(&str, &str); 3] = [
+const BUILTIN_PROTOCOLS: [(&str, &str); 4] = [
     ("openpi", include_str!("../../tasks/protocols/openpi.toml")),
+    ("openpi-fresh", include_str!("../../tasks/protocols/openpi-fresh.toml")),
     ("lerobot", include_str!("../../tasks/protocols/lerobot.toml")),
     ("libero-official", include_str!("../../tasks/protocols/libero-official.toml")),
+];
+/// Fixture-placement tables (`fixture_poses` of a protocol): name, benchmark, table. Made by
+/// `envs/python/tools/make_openpi_fixtures.py`; compiled in, and part of the protocol hash.
+const BUILTIN_FIXTURES: [(&str, &str, &str); 4] = [
+    ("openpi", "libero_spatial", include_str!("../../tasks/fixtures/openpi/libero_spatial.json")),
+    ("openpi", "libero_object", include_str!("../../tasks/fixtures/openpi/libero_object.json")),
+    ("openpi", "libero_goal", include_str!("../../tasks/fixtures/openpi/libero_goal.json")),
+    ("openpi", "libero_10", include_str!("../../tasks/fixtures/openpi/libero_10.json")),
 ];
 const SUITES_TOML: &str = include_str!("../../tasks/suites.toml");
 
@@ -77,6 +87,50 @@ pub struct Protocol {
     pub policy_cameras: BTreeMap<String, String>,
     /// LIBERO benchmark name -> policy steps per episode (after the wait steps).
     pub max_steps: BTreeMap<String, usize>,
+    /// Where the fixtures (bodies an init state does not set) stand in each episode: the name of
+    /// a table of the poses a reference harness's episode sequence gives each init state
+    /// (`tasks/fixtures/<name>/`). Absent: where this protocol's own reset puts them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fixture_poses: Option<String>,
+}
+
+/// Fixture poses per task and init state, as `tasks/fixtures/<name>/<benchmark>.json` holds them.
+#[derive(Debug, Clone, Deserialize)]
+pub struct FixtureTable {
+    pub name: String,
+    pub benchmark: String,
+    pub tasks: Vec<FixtureTask>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+pub struct FixtureTask {
+    pub task_index: usize,
+    pub task_name: String,
+    /// Root body of each fixture.
+    pub bodies: Vec<String>,
+    /// `poses[k][j]`: body j in the episode at init state k (x y z, quaternion w x y z).
+    pub poses: Vec<Vec<[f64; 7]>>,
+}
+
+impl FixtureTable {
+    /// The fixtures of `task_index` at `init_state_index`.
+    pub fn poses(&self, task_index: usize, init_state_index: usize) -> Result<Vec<FixturePose>> {
+        let task = self.tasks.iter().find(|t| t.task_index == task_index).with_context(|| {
+            format!("the {} fixture table of {} has no task {task_index}; regenerate tasks/fixtures/{} (envs/python/tools/make_openpi_fixtures.py)", self.name, self.benchmark, self.name)
+        })?;
+        let poses = task.poses.get(init_state_index).with_context(|| {
+            format!(
+                "init state {init_state_index} of {} task {task_index} has no {} fixture placement (the table covers init states 0-{}); \
+                 regenerate tasks/fixtures/{} with --episodes {} or use another protocol",
+                self.benchmark,
+                self.name,
+                task.poses.len().saturating_sub(1),
+                self.name,
+                init_state_index + 1
+            )
+        })?;
+        Ok(task.bodies.iter().zip(poses).map(|(body, pose)| FixturePose { body: body.clone(), pose: *pose }).collect())
+    }
 }
 
 impl Protocol {
@@ -112,15 +166,42 @@ impl Protocol {
                 bail!("camera {cam} has no entry in policy_cameras");
             }
         }
+        if let Some(name) = &self.fixture_poses {
+            if !BUILTIN_FIXTURES.iter().any(|(n, _, _)| n == name) {
+                let mut known: Vec<&str> = BUILTIN_FIXTURES.iter().map(|(n, _, _)| *n).collect();
+                known.dedup();
+                bail!("unknown fixture_poses table {name:?}; known: {}", known.join(", "));
+            }
+        }
         Ok(())
+    }
+
+    /// The fixture table of `benchmark` this protocol places fixtures by, if any.
+    pub fn fixture_table(&self, benchmark: &str) -> Result<Option<FixtureTable>> {
+        let Some(name) = &self.fixture_poses else { return Ok(None) };
+        let (_, _, text) = BUILTIN_FIXTURES
+            .iter()
+            .find(|(n, b, _)| n == name && *b == benchmark)
+            .with_context(|| format!("protocol {} places fixtures by the {name} table, which has none for {benchmark}", self.name))?;
+        #[derive(Deserialize)]
+        struct File {
+            benchmark: String,
+            tasks: Vec<FixtureTask>,
+        }
+        let file: File = serde_json::from_str(text).with_context(|| format!("tasks/fixtures/{name}/{benchmark}.json is malformed"))?;
+        Ok(Some(FixtureTable { name: name.clone(), benchmark: file.benchmark, tasks: file.tasks }))
     }
 
     /// First 12 hex digits of SHA-256 over the canonical JSON of every setting. Comments and
     /// key order in the TOML do not change it; any value does.
+    /// A fixture table's content counts as a setting.
     pub fn hash(&self) -> String {
-        let json = serde_json::to_vec(self).expect("protocol serialises");
-        let digest = Sha256::digest(&json);
-        digest.iter().take(6).map(|b| format!("{b:02x}")).collect()
+        let mut h = Sha256::new();
+        h.update(serde_json::to_vec(self).expect("protocol serialises"));
+        for (_, _, text) in BUILTIN_FIXTURES.iter().filter(|(n, _, _)| Some(*n) == self.fixture_poses.as_deref()) {
+            h.update(text.as_bytes());
+        }
+        h.finalize().iter().take(6).map(|b| format!("{b:02x}")).collect()
     }
 
     pub fn max_steps(&self, benchmark: &str) -> Result<usize> {
@@ -199,8 +280,9 @@ mod tests {
     #[test]
     fn every_builtin_protocol_loads_and_hashes_differently() {
         let hashes: Vec<String> = builtin_names().iter().map(|n| Protocol::load(n).unwrap().hash()).collect();
-        assert_eq!(hashes.len(), 3);
-        assert!(hashes[0] != hashes[1] && hashes[1] != hashes[2] && hashes[0] != hashes[2]);
+        assert_eq!(hashes.len(), 4);
+        let distinct: std::collections::HashSet<&String> = hashes.iter().collect();
+        assert_eq!(distinct.len(), 4, "{hashes:?}");
         assert!(hashes.iter().all(|h| h.len() == 12));
         assert_eq!(Protocol::load("lerobot").unwrap().max_steps("libero_spatial").unwrap(), 280);
     }
@@ -218,7 +300,63 @@ mod tests {
     #[test]
     fn unknown_protocol_lists_the_valid_ones() {
         let err = Protocol::load("openvla").unwrap_err().to_string();
-        assert!(err.contains("openpi, lerobot, libero-official"), "{err}");
+        assert!(err.contains("openpi, openpi-fresh, lerobot, libero-official"), "{err}");
+    }
+
+    #[test]
+    fn openpi_places_fixtures_by_its_table_and_openpi_fresh_does_not() {
+        let openpi = Protocol::load("openpi").unwrap();
+        for (benchmark, tasks) in [("libero_spatial", 10), ("libero_object", 10), ("libero_goal", 10), ("libero_10", 10)] {
+            let table = openpi.fixture_table(benchmark).unwrap().unwrap();
+            assert_eq!(table.tasks.len(), tasks, "{benchmark}");
+            assert!(table.tasks.iter().all(|t| t.poses.len() == 50 && t.poses.iter().all(|p| p.len() == t.bodies.len())), "{benchmark}");
+        }
+        // Measured (../shared/docs/protocols.md): on libero_spatial task 0 the wooden cabinet
+        // stands about 1 cm elsewhere in openpi's second episode; libero_object moves nothing.
+        let spatial = openpi.fixture_table("libero_spatial").unwrap().unwrap();
+        let t0 = &spatial.tasks[0];
+        assert_eq!(t0.bodies, ["wooden_cabinet_1_main", "flat_stove_1_main"]);
+        let moved = (0..3).map(|i| (t0.poses[1][0][i] - t0.poses[0][0][i]).powi(2)).sum::<f64>().sqrt();
+        assert!((0.005..0.02).contains(&moved), "cabinet moved {moved} m");
+        let object = openpi.fixture_table("libero_object").unwrap().unwrap();
+        assert!(object.tasks.iter().all(|t| t.poses.iter().all(|p| p == &t.poses[0])));
+
+        let poses = spatial.poses(0, 1).unwrap();
+        assert_eq!((poses[0].body.as_str(), poses[0].pose), ("wooden_cabinet_1_main", t0.poses[1][0]));
+        let err = spatial.poses(0, 50).unwrap_err().to_string();
+        assert!(err.contains("init state 50") && err.contains("covers init states 0-49") && err.contains("--episodes 51"), "{err}");
+
+        let fresh = Protocol::load("openpi-fresh").unwrap();
+        assert!(fresh.fixture_table("libero_spatial").unwrap().is_none());
+        // Apart from its name and the table, openpi-fresh is openpi.
+        let renamed = Protocol { name: openpi.name.clone(), description: openpi.description.clone(), fixture_poses: Some("openpi".into()), ..fresh.clone() };
+        assert_eq!(renamed, openpi);
+    }
+
+    #[test]
+    fn fixture_tables_parse_to_the_exact_floats_python_wrote() {
+        // serde_json without `float_roundtrip` reads e.g. 0.9996222395588725 as ...724: the
+        // poses must be the nearest f64 of their text, as Python and Rust's `str::parse` read it.
+        let openpi = Protocol::load("openpi").unwrap();
+        for (_, benchmark, text) in BUILTIN_FIXTURES {
+            let table = openpi.fixture_table(benchmark).unwrap().unwrap();
+            let mut rest: &str = text;
+            for task in &table.tasks {
+                let start = rest.find("\"poses\":").expect("a poses key per task") + 8;
+                let end = start + rest[start..].find('}').unwrap();
+                let exact: Vec<f64> = rest[start..end].split(|c: char| !(c.is_ascii_digit() || "-+.eE".contains(c))).filter(|t| !t.is_empty()).map(|t| t.parse().unwrap()).collect();
+                let parsed: Vec<f64> = task.poses.iter().flatten().flatten().copied().collect();
+                assert_eq!(parsed, exact, "{benchmark} task {}", task.task_index);
+                rest = &rest[end..];
+            }
+        }
+    }
+
+    #[test]
+    fn unknown_fixture_tables_are_refused() {
+        let text = include_str!("../../tasks/protocols/openpi.toml").replace("fixture_poses = \"openpi\"", "fixture_poses = \"lerobot\"");
+        let err = format!("{:#}", Protocol::parse(&text, "t").unwrap_err());
+        assert!(err.contains("unknown fixture_poses table \"lerobot\"; known: openpi"), "{err}");
     }
 
     #[test]

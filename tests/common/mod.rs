@@ -3,8 +3,11 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::time::Duration;
 
+use geopredict_envs::messages::{FromWorker, Observation, ResetRequest, ToWorker};
 use geopredict_envs::pyenv::{self, PythonEnv, Stack};
+use geopredict_harness::workers::{Event, WorkerPool};
 use serde_json::Value;
 
 /// The `geopredict-eval` binary cargo built for these tests.
@@ -72,4 +75,29 @@ pub fn worker_pids(parent: u32) -> Vec<i32> {
         }
     }
     pids
+}
+
+/// The observation after each reset and its wait steps, run in this order by one fresh worker.
+pub fn reset_observations(resets: &[ResetRequest]) -> Vec<Observation> {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut pool = WorkerPool::spawn_exe(&bin(), 1, &python(), tmp.path()).unwrap();
+    let mut pending = resets.iter();
+    let mut observations = Vec::new();
+    while observations.len() < resets.len() {
+        match pool.recv_timeout(Duration::from_secs(600)).expect("worker answered within 10 minutes") {
+            Event::Message { msg: FromWorker::Hello(_), .. } if observations.is_empty() => {
+                pool.send(0, &ToWorker::Reset(pending.next().unwrap().clone()));
+            }
+            Event::Message { msg: FromWorker::EpisodeStarted(s), .. } => {
+                observations.push(s.obs);
+                if let Some(next) = pending.next() {
+                    pool.send(0, &ToWorker::Reset(next.clone()));
+                }
+            }
+            Event::Message { msg, .. } => panic!("unexpected {msg:?}"),
+            Event::Lost { reason, .. } => panic!("worker lost: {reason}: {}", std::fs::read_to_string(pool.log_path(0)).unwrap_or_default()),
+        }
+    }
+    pool.shutdown();
+    observations
 }
