@@ -45,3 +45,34 @@ fn corrupt_results_are_refused_and_left_untouched() {
     assert_eq!(std::fs::read(dir.join("episodes.jsonl")).unwrap(), corrupt);
     assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "no file was added");
 }
+
+#[test]
+fn bad_remote_policy_settings_are_refused_with_what_to_do() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("never");
+    let o = out.to_str().unwrap();
+    let run = |extra: &[&str]| one_error_line(&[&["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--out", o][..], extra].concat());
+    let err = run(&["--policy", "wss://example.org:443"]);
+    assert!(err.contains("ws://"), "{err}");
+    let err = run(&["--policy", "ws://127.0.0.1:9", "--checkpoint", "checkpoints/geopredict-small-libero-object"]);
+    assert!(err.contains("drop --checkpoint"), "{err}");
+    let err = run(&["--api-key", "k"]);
+    assert!(err.contains("ws://HOST:PORT"), "{err}");
+
+    // Nothing listening: retried with backoff for --server-timeout, then one error line.
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let url = format!("ws://127.0.0.1:{port}");
+    let refused = eval(&["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--policy", &url, "--server-timeout", "2", "--out", o]);
+    assert_eq!(refused.status.code(), Some(1));
+    let err = String::from_utf8(refused.stderr).unwrap();
+    let last = err.trim_end().lines().last().unwrap();
+    assert!(last.starts_with("error: ") && last.contains("no policy server answered") && last.contains("geopredict-eval serve"), "{err}");
+    assert!(!out.exists(), "nothing was written for refused runs");
+
+    let err = one_error_line(&["serve", "--checkpoint", tmp.path().join("missing").to_str().unwrap(), "--port", "0"]);
+    assert!(err.contains("missing"), "{err}");
+    let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = busy.local_addr().unwrap().port().to_string();
+    let err = one_error_line(&["serve", "--policy", "zero", "--host", "127.0.0.1", "--port", &port]);
+    assert!(err.contains("choose another --port"), "{err}");
+}

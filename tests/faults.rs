@@ -174,7 +174,12 @@ fn a_resume_with_other_checkpoint_content_or_init_states_is_refused_and_nothing_
     let out = tmp.path().join("states");
     let mut args = run_args(&out, 1, 1);
     args.extend(["--max-retries", "0", "--init-states", a.to_str().unwrap()].map(String::from));
-    eval_ok(&strs(&args)); // one infra record (the states do not fit the task), exit 0
+    // One infra record (the states do not fit the task): kept, and the run exits 1 because
+    // nothing was measured, however short it is.
+    let failed = eval(&strs(&args));
+    assert_eq!(failed.status.code(), Some(1));
+    let stderr = String::from_utf8_lossy(&failed.stderr);
+    assert!(stderr.trim_end().lines().last().unwrap().starts_with("error: every episode this run finished (1) failed as infra"), "{stderr}");
     let before = std::fs::read(out.join("episodes.jsonl")).unwrap();
     let n = args.len();
     args[n - 1] = b.to_str().unwrap().into();

@@ -114,6 +114,17 @@ pub fn ensure_viewer() -> Result<PathBuf> {
     Ok(venv)
 }
 
+/// openpi's own client package (`openpi-client` from PyPI, numpy < 2) for the tests and
+/// benches of our websocket client and server.
+pub const OPENPI_CLIENT_LOCK: &str = include_str!("../python/requirements-openpi-client.txt");
+
+/// The venv holding `openpi-client`, installed on first use.
+pub fn ensure_openpi_client() -> Result<PathBuf> {
+    let venv = venv_base().join("openpi-client");
+    ensure_venv("openpi-client", OPENPI_CLIENT_LOCK, &venv, false)?;
+    Ok(venv)
+}
+
 /// Returns the stack's venv, installing it (and the EGL packages) first if needed.
 /// Safe to call from several processes at once: installs are serialised by a file lock.
 pub fn ensure(stack: Stack) -> Result<PythonEnv> {

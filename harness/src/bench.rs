@@ -5,7 +5,7 @@
 //! Both sides count wait steps plus policy steps, and time from the first reset to the last
 //! step, env construction excluded.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -14,7 +14,8 @@ use anyhow::{bail, Context, Result};
 use geopredict_envs::pyenv::{self, PythonEnv};
 use serde::{Deserialize, Serialize};
 
-use crate::cli::{BenchArgs, RunArgs};
+use crate::cli::BenchArgs;
+use clap::Parser;
 use crate::records::EpisodeRecord;
 
 #[derive(Debug, Clone, Serialize)]
@@ -135,36 +136,22 @@ fn plain_python(
 }
 
 fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> Result<(usize, f64)> {
-    let run_args = RunArgs {
-        suite: Some(args.suite.clone()),
-        tasks: args.task.to_string(),
-        trials: Some(args.episodes),
-        first_trial: 0,
-        workers,
-        policy: Some("zero".into()),
-        expert_noise: 0.0,
-        expert_randomize: false,
-        no_render: false,
-        checkpoint: None,
-        tokenizer: None,
-        no_normalize: false,
-        protocol: "openpi".into(),
-        max_steps: Some(args.steps),
-        seed: None,
-        fast_render: false,
-        init_states: None,
-        stack: args.stack,
-        rerun: crate::recording::KeepRecordings::Off,
-        rerun_connect: None,
-        rerun_max: crate::recording::KeepMax(None),
-        video: crate::recording::KeepRecordings::Off,
-        video_max: crate::recording::KeepMax(None),
-        predicted_depth: false,
-        out: Some(PathBuf::from(out)),
-        worker_timeout: None,
-        max_retries: 0,
-        recycle_after: 0,
-    };
+    // The flags a user would type, so the bench runs exactly what the CLI would.
+    let flags = [
+        "geopredict-eval".to_string(),
+        format!("--suite={}", args.suite),
+        format!("--tasks={}", args.task),
+        format!("--trials={}", args.episodes),
+        format!("--workers={workers}"),
+        "--policy=zero".into(),
+        format!("--max-steps={}", args.steps),
+        format!("--stack={}", args.stack),
+        "--rerun=off".into(),
+        "--video=off".into(),
+        "--max-retries=0".into(),
+        format!("--out={}", out.display()),
+    ];
+    let run_args = crate::cli::Cli::try_parse_from(&flags).context("bench flags")?.run;
     let spec = run_args.lower()?;
     let eval = crate::run::evaluate(&spec, Arc::new(AtomicBool::new(false)), false)?;
     let records = crate::records::read_records(out)?;

@@ -45,6 +45,9 @@ pub enum Command {
         #[arg(long)]
         viewer: bool,
     },
+    /// Serve a policy over openpi's websocket protocol (what openpi's LIBERO client and
+    /// `--policy ws://HOST:PORT` speak), with GET /healthz and batching of concurrent requests.
+    Serve(ServeArgs),
     /// Env-steps/s of geopredict-eval (zero policy) beside a plain Python loop, 1 and 2 processes.
     Bench(BenchArgs),
     /// Policy tools.
@@ -78,6 +81,33 @@ pub enum PolicyCommand {
 }
 
 #[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// `pi0`, `geopredict` (both need --checkpoint) or `zero`.
+    #[arg(long, default_value = "geopredict")]
+    pub policy: String,
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// SentencePiece tokenizer when the checkpoint folder has none.
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    /// Serve a checkpoint without norm_stats.json (test weights).
+    #[arg(long)]
+    pub no_normalize: bool,
+    /// Address to listen on.
+    #[arg(long, default_value = "0.0.0.0")]
+    pub host: String,
+    /// Port (openpi's default is 8000; 0 picks a free one and prints it).
+    #[arg(long, default_value_t = 8000)]
+    pub port: u16,
+    /// Requests from different clients batched into one policy call at most (1: no batching).
+    #[arg(long, default_value_t = 8)]
+    pub max_batch: usize,
+    /// Milliseconds the policy waits for more requests after the first of a batch.
+    #[arg(long, default_value_t = 5)]
+    pub batch_wait_ms: u64,
+}
+
+#[derive(Debug, Clone, Args)]
 pub struct RunArgs {
     /// Suite: libero-spatial, libero-object, libero-goal, libero-long, or libero (all four).
     #[arg(long)]
@@ -99,9 +129,17 @@ pub struct RunArgs {
     /// stand-in track and depth predictions, to check recordings' prediction views), `expert`
     /// (the privileged scripted expert in each worker; tasks in tasks/expert.toml; the default
     /// of `record`), `pi0` or `geopredict` (both need --checkpoint; a GeoPredict checkpoint has
-    /// a `geopredict` config section).
+    /// a `geopredict` config section), or `ws://HOST:PORT`: a policy server speaking openpi's
+    /// websocket protocol (openpi's serve_policy.py, or `geopredict-eval serve`).
     #[arg(long)]
     pub policy: Option<String>,
+    /// `--policy ws://..`: sent as `Authorization: Api-Key KEY`, as openpi's client does.
+    #[arg(long)]
+    pub api_key: Option<String>,
+    /// `--policy ws://..`: seconds to wait for one response (a request past it is an infra
+    /// failure of its episode, retried), and for the server to accept a connection.
+    #[arg(long, default_value_t = 300)]
+    pub server_timeout: u64,
     /// `--policy expert`: std of Gaussian noise added to the executed arm commands (DART);
     /// the clean expert action is recorded as the label.
     #[arg(long, default_value_t = 0.0)]
@@ -126,7 +164,7 @@ pub struct RunArgs {
     /// (openpi: PaliGemma's `paligemma_tokenizer.model`).
     #[arg(long)]
     pub tokenizer: Option<PathBuf>,
-    /// Protocol: openpi, lerobot, libero-official, or a path to a protocol .toml.
+    /// Protocol: openpi, openpi-fresh, lerobot, libero-official, or a path to a protocol .toml.
     #[arg(long, default_value = "openpi")]
     pub protocol: String,
     /// Override the protocol's policy steps per episode (smoke runs; changes the protocol hash).
@@ -271,6 +309,8 @@ pub struct RunSpec {
     pub record: bool,
     /// Worker deadlines, retries and recycling (they never change results, only robustness).
     pub faults: FaultPolicy,
+    /// With `--policy ws://..`.
+    pub server: Option<crate::openpi_ws::client::ClientSettings>,
 }
 
 pub const POLICIES: [&str; 5] = ["zero", "zero-predicting", "expert", "pi0", "geopredict"];
@@ -320,9 +360,28 @@ impl RunArgs {
             faults = faults.with_timeout(std::time::Duration::from_secs(secs));
         }
         let policy = self.policy.clone().unwrap_or_else(|| "zero".into());
-        if !POLICIES.contains(&policy.as_str()) {
-            bail!("unknown policy {policy:?}; valid: {}", POLICIES.join(", "));
+        if policy.starts_with("wss://") {
+            bail!("--policy {policy}: TLS (wss://) is not supported; reach the server over ws:// (an SSH tunnel, for example)");
         }
+        let remote = policy.starts_with("ws://");
+        if !remote && !POLICIES.contains(&policy.as_str()) {
+            bail!("unknown policy {policy:?}; valid: {}, or ws://HOST:PORT (an openpi policy server)", POLICIES.join(", "));
+        }
+        if remote && (self.checkpoint.is_some() || self.tokenizer.is_some()) {
+            bail!("--policy {policy} is served remotely: drop --checkpoint/--tokenizer (the server loads its own)");
+        }
+        if remote && self.server_timeout == 0 {
+            bail!("--server-timeout must be at least 1 second");
+        }
+        if !remote && self.api_key.is_some() {
+            bail!("--api-key is for --policy ws://HOST:PORT");
+        }
+        let server = remote.then(|| crate::openpi_ws::client::ClientSettings {
+            url: policy.clone(),
+            api_key: self.api_key.clone(),
+            request_timeout: std::time::Duration::from_secs(self.server_timeout),
+            connect_wait: std::time::Duration::from_secs(self.server_timeout),
+        });
         if (policy == "pi0" || policy == "geopredict") && self.checkpoint.is_none() {
             bail!("--policy {policy} needs --checkpoint DIR (config.json + safetensors)");
         }
@@ -356,9 +415,12 @@ impl RunArgs {
         }
         let out = self.out.clone().unwrap_or_else(|| {
             let stamp = crate::stamp::utc_iso(crate::stamp::unix_now()).replace(':', "");
+            // `ws://host:8000` -> `ws-host-8000`: one folder, no nesting.
+            let slug: String = policy.trim_start_matches("ws://").chars().map(|c| if c.is_ascii_alphanumeric() || "._-".contains(c) { c } else { '-' }).collect();
+            let slug = if remote { format!("ws-{slug}") } else { slug };
             geopredict_envs::pyenv::project_root()
                 .join("results")
-                .join(format!("{suite_arg}_{policy}_{}_{stamp}", protocol.name))
+                .join(format!("{suite_arg}_{slug}_{}_{stamp}", protocol.name))
         });
         Ok(RunSpec {
             suite_arg,
@@ -384,6 +446,7 @@ impl RunArgs {
             expert,
             record: false,
             faults,
+            server,
         })
     }
 }

@@ -11,6 +11,7 @@ pub mod cli;
 pub mod dataset;
 pub mod expert;
 pub mod import;
+pub mod openpi_ws;
 pub mod orchestrator;
 pub mod protocol;
 pub mod recording;

@@ -57,6 +57,10 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Some(Command::Serve(args)) => {
+            geopredict_harness::openpi_ws::server::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Bench(args)) => {
             bench::run(&args)?;
             Ok(ExitCode::SUCCESS)
@@ -103,6 +107,14 @@ fn evaluate(spec: &geopredict_harness::cli::RunSpec) -> Result<ExitCode> {
     if eval.interrupted {
         eprintln!("interrupted: finished episodes are in {}; rerun the same command with --out to resume", spec.out.display());
         return Ok(ExitCode::from(130));
+    }
+    if let Some(last) = &eval.all_infra {
+        anyhow::bail!(
+            "every episode this run finished ({}) failed as infra (last: {}); nothing was measured: fix the setup (worker logs in {}/workers/) and rerun the same command",
+            eval.new_episodes,
+            last.lines().last().unwrap_or(last),
+            spec.out.display()
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

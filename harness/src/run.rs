@@ -1,6 +1,7 @@
 //! One evaluation from a validated [`RunSpec`]: policy, Python env, run folder, episodes,
 //! tables.
 
+use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
@@ -9,6 +10,7 @@ use geopredict_envs::pyenv;
 use geopredict_policy::{Pi0Policy, Policy, ZeroPolicy};
 
 use crate::cli::RunSpec;
+use crate::openpi_ws::client::RemotePolicy;
 use crate::dataset::{DatasetInfo, DatasetWriter};
 use crate::orchestrator::{plan_episodes, Actor, Orchestrator};
 use crate::recording::{Recorder, RecordingConfig};
@@ -22,18 +24,32 @@ pub struct Evaluation {
     pub summary: Summary,
     pub interrupted: bool,
     pub new_episodes: usize,
+    /// When every episode this run finished failed as infra (a run too short for the stop
+    /// threshold): the last one's error.
+    pub all_infra: Option<String>,
     /// `record`: the dataset as it stands after this run.
     pub dataset: Option<DatasetInfo>,
 }
 
-pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
-    match spec.policy.as_str() {
+/// The run's policy, and for a remote one the hash of its server's metadata (our server's
+/// names its checkpoint's content hash), which stands in for the checkpoint hash.
+pub fn make_policy(spec: &RunSpec) -> Result<(Box<dyn Policy>, Option<String>)> {
+    if let Some(server) = &spec.server {
+        let remote = RemotePolicy::connect(server.clone())?;
+        let hash = remote.metadata_hash();
+        return Ok((Box::new(remote), Some(hash)));
+    }
+    Ok((load_policy(&spec.policy, spec.checkpoint.as_deref(), spec.tokenizer.as_deref(), spec.no_normalize, spec.predicted_depth)?, None))
+}
+
+/// An in-process policy: `zero`, `zero-predicting`, or a `pi0` / `geopredict` checkpoint.
+pub fn load_policy(name: &str, checkpoint: Option<&Path>, tokenizer: Option<&Path>, no_normalize: bool, predicted_depth: bool) -> Result<Box<dyn Policy>> {
+    match name {
         "zero" => Ok(Box::new(ZeroPolicy::new(ZERO_POLICY_HORIZON))),
         "zero-predicting" => Ok(Box::new(ZeroPolicy::predicting(ZERO_POLICY_HORIZON))),
         name @ ("pi0" | "geopredict") => {
-            let dir = spec.checkpoint.as_ref().with_context(|| format!("--policy {name} needs --checkpoint DIR"))?;
-            let mut policy = Pi0Policy::load_with_tokenizer(dir, spec.tokenizer.as_deref())
-                .with_context(|| format!("loading the {name} checkpoint {}", dir.display()))?;
+            let dir = checkpoint.with_context(|| format!("--policy {name} needs --checkpoint DIR"))?;
+            let mut policy = Pi0Policy::load_with_tokenizer(dir, tokenizer).with_context(|| format!("loading the {name} checkpoint {}", dir.display()))?;
             if policy.tokenizer.is_none() {
                 bail!(
                     "{} has no tokenizer.model or paligemma_tokenizer.model; pass --tokenizer FILE (PaliGemma's SentencePiece model)",
@@ -48,7 +64,7 @@ pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
                 ("pi0", true) => bail!("{} is a GeoPredict checkpoint (config.json has a `geopredict` section); use --policy geopredict", dir.display()),
                 _ => {}
             }
-            match (policy.norm_stats.is_some(), spec.no_normalize) {
+            match (policy.norm_stats.is_some(), no_normalize) {
                 (false, false) => bail!(
                     "{} has no norm_stats.json: the policy's actions would come out unnormalised; add the stats it was trained with (openpi's norm_stats.json format), or pass --no-normalize for test weights",
                     dir.display()
@@ -56,10 +72,10 @@ pub fn make_policy(spec: &RunSpec) -> Result<Box<dyn Policy>> {
                 (true, true) => bail!("{} has norm_stats.json: drop --no-normalize", dir.display()),
                 _ => {}
             }
-            policy.predict_depth = spec.predicted_depth;
+            policy.predict_depth = predicted_depth;
             Ok(Box::new(policy))
         }
-        other => anyhow::bail!("unknown policy {other}"),
+        other => bail!("unknown policy {other}; valid: zero, zero-predicting, pi0, geopredict"),
     }
 }
 
@@ -95,20 +111,20 @@ pub fn files_hash(files: &[std::path::PathBuf]) -> Result<String> {
 
 /// The checkpoint's identity: its config, weights, norm stats and tokenizer (`--tokenizer`
 /// too), whatever path they sit at. Training state and notes are not part of it.
-pub fn checkpoint_hash(spec: &RunSpec) -> Result<Option<String>> {
-    let Some(dir) = &spec.checkpoint else { return Ok(None) };
+pub fn checkpoint_hash(checkpoint: Option<&Path>, tokenizer: Option<&Path>) -> Result<Option<String>> {
+    let Some(dir) = checkpoint else { return Ok(None) };
     let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("cannot read the checkpoint folder {}", dir.display()))?
         .flatten()
         .map(|e| e.path())
         .filter(|p| {
             let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            (name.ends_with(".safetensors") && name != "train_state.safetensors")
+            (name.ends_with(".safetensors") && name != geopredict_policy::checkpoint::TRAIN_STATE_FILE)
                 || matches!(name.as_str(), "config.json" | "norm_stats.json" | "tokenizer.model" | "paligemma_tokenizer.model")
         })
         .collect();
     files.sort();
-    files.extend(spec.tokenizer.iter().cloned());
+    files.extend(tokenizer.map(Path::to_path_buf));
     Ok(Some(files_hash(&files)?))
 }
 
@@ -122,7 +138,7 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
         policy: policy_name.to_string(),
         python_stack: spec.stack.name().to_string(),
         packages: Default::default(),
-        checkpoint_hash: checkpoint_hash(spec)?,
+        checkpoint_hash: checkpoint_hash(spec.checkpoint.as_deref(), spec.tokenizer.as_deref())?,
         init_states_hash: spec.init_states.as_ref().map(|p| files_hash(std::slice::from_ref(p))).transpose()?,
         created: crate::stamp::utc_iso(crate::stamp::unix_now()),
         command: std::env::args().collect(),
@@ -131,16 +147,22 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
 
 pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
     let plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.first_trial..spec.first_trial + spec.trials, spec.init_states.as_ref())?;
-    let mut policy = match spec.expert {
-        Some(_) => None,
-        None => Some(make_policy(spec)?),
+    let (mut policy, served_hash) = match spec.expert {
+        Some(_) => (None, None),
+        None => {
+            let (p, hash) = make_policy(spec)?;
+            (Some(p), hash)
+        }
     };
     let id = match (&policy, &spec.expert) {
         (Some(p), _) => policy_id(spec, p.name()),
         (None, Some(e)) => crate::expert::policy_id(e),
         (None, None) => unreachable!("no policy and no expert"),
     };
-    let info = run_info(spec, &id)?;
+    let mut info = run_info(spec, &id)?;
+    if served_hash.is_some() {
+        info.checkpoint_hash = served_hash;
+    }
     if spec.record {
         crate::dataset::refuse_non_dataset(&spec.out)?;
     }
@@ -195,7 +217,12 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         Some(d) => Some(d.write_index(spec.protocol.render_size, &spec.protocol.cameras, &info.policy, &info.protocol_hash)?),
         None => None,
     };
-    Ok(Evaluation { summary, interrupted: outcome.interrupted, new_episodes: outcome.new_records.len(), dataset })
+    let infra = |r: &&crate::records::EpisodeRecord| r.failure_kind == Some(crate::records::FailureKind::Infra);
+    let all_infra = match outcome.new_records.last() {
+        Some(last) if outcome.new_records.iter().all(|r| infra(&r)) => Some(last.error.clone().unwrap_or_default()),
+        _ => None,
+    };
+    Ok(Evaluation { summary, interrupted: outcome.interrupted, new_episodes: outcome.new_records.len(), all_infra, dataset })
 }
 
 /// Rebuilds the tables of a run folder from its records.

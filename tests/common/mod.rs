@@ -61,6 +61,11 @@ pub fn rerun_cli() -> PathBuf {
     pyenv::ensure_viewer().expect("installing the viewer tools").join("bin").join("rerun")
 }
 
+/// Python of the venv with PyPI's `openpi-client`, installed on first use.
+pub fn openpi_client_python() -> PathBuf {
+    pyenv::ensure_openpi_client().expect("installing openpi-client").join("bin").join("python")
+}
+
 /// Pids of the running `geopredict-eval worker` processes whose parent is `parent`.
 pub fn worker_pids(parent: u32) -> Vec<i32> {
     let mut pids = Vec::new();
