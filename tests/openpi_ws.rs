@@ -232,3 +232,29 @@ fn a_run_through_serve_equals_the_same_run_in_process() {
     assert!(li["checkpoint_hash"].as_str().is_some_and(|h| h.len() == 12), "{li}");
     assert_eq!(ri["checkpoint_hash"], li["checkpoint_hash"], "{ri}");
 }
+
+#[test]
+fn our_client_waits_for_a_late_server_and_resends_after_a_dropped_connection() {
+    let tmp = tempfile::tempdir().unwrap();
+    let log = tmp.path().join("requests.jsonl");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let url = format!("ws://127.0.0.1:{port}");
+    let out = tmp.path().join("run");
+    let run = Command::new(bin()).args(run_args(out.to_str().unwrap(), &url, "10")).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
+    // Nothing listens for 3 s: the client backs off and retries.
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    let _server = Server::python(&log, &["--port", &port.to_string(), "--drop-at", "2"]);
+    let done = run.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&done.stderr);
+    assert!(done.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("waiting for the policy server at {url}")), "{stderr}");
+
+    let recs = records(&out);
+    assert_eq!(recs.len(), 1);
+    assert_eq!((&recs[0]["failure_kind"], &recs[0]["infra_retries"], &recs[0]["steps"]), (&Value::from("policy"), &Value::from(0), &Value::from(10)), "{}", recs[0]);
+    // Request 2 was dropped unanswered and resent on a new connection: same seed, same request.
+    let requests: Vec<Value> = std::fs::read_to_string(&log).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(requests.len(), 3, "{requests:?}");
+    assert_eq!(requests[1], requests[2]);
+    assert_ne!(requests[0]["noise_seed"], requests[1]["noise_seed"]);
+}

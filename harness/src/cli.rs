@@ -85,6 +85,8 @@ pub struct ServeArgs {
     /// `pi0`, `geopredict` (both need --checkpoint) or `zero`.
     #[arg(long, default_value = "geopredict")]
     pub policy: String,
+    /// Checkpoint folder (config.json, safetensors, norm_stats.json, tokenizer), as `--policy
+    /// pi0|geopredict --checkpoint` of a run takes it.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// SentencePiece tokenizer when the checkpoint folder has none.

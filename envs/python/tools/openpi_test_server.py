@@ -4,12 +4,13 @@
 and answers a zero action chunk. tests/openpi_ws.rs points `--policy ws://..` at it.
 
     .venv/openpi-client/bin/python envs/python/tools/openpi_test_server.py --log FILE \
-        [--api-key KEY] [--fail-after N] [--dump DIR] [--horizon 50] [--action-dim 7]
+        [--port P] [--api-key KEY] [--fail-after N] [--drop-at N] [--dump DIR] [--horizon 50] [--action-dim 7]
 
 Prints `listening on PORT` once it accepts connections. `--fail-after N` answers the
 (N+1)-th request and later ones as openpi's server answers an exception: the traceback as a
 text frame, then close code 1011. `--dump DIR` writes the first request's images as raw bytes,
-`DIR/observation_image.rgb` and `DIR/observation_wrist_image.rgb`.
+`DIR/observation_image.rgb` and `DIR/observation_wrist_image.rgb`. `--drop-at N` drops the TCP
+connection instead of answering the N-th request (once), as a crashed proxy or server would.
 """
 
 import argparse
@@ -37,6 +38,8 @@ def main():
     ap.add_argument("--api-key")
     ap.add_argument("--fail-after", type=int)
     ap.add_argument("--dump")
+    ap.add_argument("--drop-at", type=int)
+    ap.add_argument("--port", type=int, default=0)
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--action-dim", type=int, default=7)
     args = ap.parse_args()
@@ -58,6 +61,9 @@ def main():
                 for key in ["observation/image", "observation/wrist_image"]:
                     np.ascontiguousarray(obs[key]).tofile(os.path.join(args.dump, key.replace("/", "_") + ".rgb"))
             served[0] += 1
+            if served[0] == args.drop_at:
+                ws.socket.close()  # no answer, no close frame
+                return
             if args.fail_after is not None and served[0] > args.fail_after:
                 ws.send("Traceback (most recent call last):\nRuntimeError: test server told to fail")
                 ws.close(websockets.frames.CloseCode.INTERNAL_ERROR, "Internal server error. Traceback included in previous frame.")
@@ -65,7 +71,7 @@ def main():
             actions = np.zeros((args.horizon, args.action_dim), dtype=np.float32)
             ws.send(packer.pack({"actions": actions, "server_timing": {"infer_ms": 0.0}}))
 
-    with websockets.sync.server.serve(handler, "127.0.0.1", 0, compression=None, max_size=None,
+    with websockets.sync.server.serve(handler, "127.0.0.1", args.port, compression=None, max_size=None,
                                       process_request=check_key) as server:
         print(f"listening on {server.socket.getsockname()[1]}", flush=True)
         server.serve_forever()
