@@ -781,6 +781,11 @@ mod tests {
         assert_eq!((paper.steps, paper.batch_size, paper.optim.schedule.peak_lr, paper.data.depth_steps.len()), (40_000, 32, 2.5e-5, 51));
         assert!(paper.model.is_none() && paper.init.as_ref().unwrap().starts_with(tasks_train("")));
         assert!(paper.model_json(0).unwrap_err().to_string().contains("init checkpoint"));
+        // Stage 2 continues the shipped checkpoint with small's model on a fresh schedule.
+        let stage2 = TrainConfig::load(&tasks_train("small-stage2.toml")).unwrap();
+        let shipped = geopredict_envs::pyenv::project_root().join("checkpoints/geopredict-small-libero-object");
+        assert_eq!(stage2.init.as_deref().map(|p| p.canonicalize().unwrap()), Some(shipped.canonicalize().unwrap()));
+        assert_eq!((stage2.steps, stage2.seed, stage2.model_json(300).unwrap()), (1800, 1, small.model_json(300).unwrap()));
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");
