@@ -31,8 +31,8 @@ pub struct Evaluation {
     pub dataset: Option<DatasetInfo>,
 }
 
-/// The run's policy, and for a remote one the hash of its server's metadata (our server's
-/// names its checkpoint's content hash), which stands in for the checkpoint hash.
+/// The run's policy, and for a remote one the checkpoint hash its server announces
+/// ([`RemotePolicy::metadata_hash`]), which stands in for the checkpoint content hash.
 pub fn make_policy(spec: &RunSpec) -> Result<(Box<dyn Policy>, Option<String>)> {
     if let Some(server) = &spec.server {
         let remote = RemotePolicy::connect(server.clone())?;
