@@ -125,6 +125,17 @@ pub fn ensure_openpi_client() -> Result<PathBuf> {
     Ok(venv)
 }
 
+/// Ray (PyPI `ray`, core only) for `envs/python/tools/ray_eval.py`, which runs the shards of
+/// an evaluation as Ray tasks; apart from the LIBERO stacks (the launcher imports no simulator).
+pub const RAY_LOCK: &str = include_str!("../python/requirements-ray.txt");
+
+/// The venv holding Ray, installed on first use.
+pub fn ensure_ray() -> Result<PathBuf> {
+    let venv = venv_base().join("ray");
+    ensure_venv("ray", RAY_LOCK, &venv, false)?;
+    Ok(venv)
+}
+
 /// Returns the stack's venv, installing it (and the EGL packages) first if needed.
 /// Safe to call from several processes at once: installs are serialised by a file lock.
 pub fn ensure(stack: Stack) -> Result<PythonEnv> {

@@ -25,6 +25,18 @@ pub struct Cli {
 pub enum Command {
     /// Rebuild summary.csv/json/md of a run folder from its episodes.jsonl (no simulator).
     Summarize { dir: PathBuf },
+    /// Merge run folders (the `--shard` parts of one plan, from any machines) into one run
+    /// folder whose tables equal a single-machine run's. Refuses mixed protocols, policies,
+    /// checkpoints, stacks or plans, and missing shards or episodes unless --allow-partial.
+    Merge(crate::merge::MergeArgs),
+    /// Success tables of a run with Wilson intervals, the paper's numbers beside them, and
+    /// against a baseline run a paired exact McNemar test per task and suite; appends to a
+    /// history CSV and plots it.
+    Report(crate::report::ReportArgs),
+    /// Check that this machine's stack reproduces the pinned one: hash the settled first
+    /// observation of every init state and compare with the golden file committed for the
+    /// stack, naming any task and init state that drifted. Run it before a nightly evaluation.
+    Preflight(crate::preflight::PreflightArgs),
     /// Record a demonstration dataset: run a policy (by default the scripted expert) through
     /// the protocol and keep every successful episode's frames, depth, keypoints and actions
     /// (format: docs/dataset.md). Rerunning the same command resumes.
@@ -44,6 +56,9 @@ pub enum Command {
         /// Also install the viewer tools (pip rerun-sdk==0.36.3) into .venv/viewer.
         #[arg(long)]
         viewer: bool,
+        /// Also install Ray into .venv/ray (for envs/python/tools/ray_eval.py).
+        #[arg(long)]
+        ray: bool,
     },
     /// Serve a policy over openpi's websocket protocol (what openpi's LIBERO client and
     /// `--policy ws://HOST:PORT` speak), with GET /healthz and batching of concurrent requests.
@@ -224,6 +239,11 @@ pub struct RunArgs {
     /// Replace each worker with a fresh process after this many episodes (0: never).
     #[arg(long, default_value_t = 0)]
     pub recycle_after: usize,
+    /// Run shard I of N (counting from 1) of the episode plan: contiguous parts of equal
+    /// expected steps, cut at task boundaries where one is near. Put the shard folders back
+    /// together with `geopredict-eval merge`.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<crate::shard::Shard>,
 }
 
 #[derive(Debug, Args)]
@@ -313,6 +333,7 @@ pub struct RunSpec {
     pub faults: FaultPolicy,
     /// With `--policy ws://..`.
     pub server: Option<crate::openpi_ws::client::ClientSettings>,
+    pub shard: Option<crate::shard::Shard>,
 }
 
 pub const POLICIES: [&str; 5] = ["zero", "zero-predicting", "expert", "pi0", "geopredict"];
@@ -420,9 +441,10 @@ impl RunArgs {
             // `ws://host:8000` -> `ws-host-8000`: one folder, no nesting.
             let slug: String = policy.trim_start_matches("ws://").chars().map(|c| if c.is_ascii_alphanumeric() || "._-".contains(c) { c } else { '-' }).collect();
             let slug = if remote { format!("ws-{slug}") } else { slug };
+            let shard = self.shard.map(|s| format!("_shard{}of{}", s.index, s.count)).unwrap_or_default();
             geopredict_envs::pyenv::project_root()
                 .join("results")
-                .join(format!("{suite_arg}_{slug}_{}_{stamp}", protocol.name))
+                .join(format!("{suite_arg}_{slug}_{}{shard}_{stamp}", protocol.name))
         });
         Ok(RunSpec {
             suite_arg,
@@ -449,6 +471,7 @@ impl RunArgs {
             record: false,
             faults,
             server,
+            shard: self.shard,
         })
     }
 }

@@ -48,12 +48,39 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             print!("{}", s.markdown());
             Ok(ExitCode::SUCCESS)
         }
-        Some(Command::Setup { stack, viewer }) => {
+        Some(Command::Merge(args)) => {
+            let m = geopredict_harness::merge::run(&args)?;
+            print!("{}", m.summary.markdown());
+            println!("\nmerged {} episodes from {} folders into {}", m.episodes, args.dirs.len(), args.out.display());
+            if !m.missing.is_empty() || !m.missing_shards.is_empty() {
+                eprintln!(
+                    "warning: partial merge: {} planned episodes of the given shards have no record, and shards [{}] are missing (run.json lists both)",
+                    m.missing.len(),
+                    m.missing_shards.join(", ")
+                );
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Preflight(args)) => {
+            let o = geopredict_harness::preflight::run(&args)?;
+            if args.write_golden {
+                println!("preflight: wrote the fingerprints of {} init states into {}", o.checked, o.golden_dir.display());
+            } else {
+                println!("preflight: all {} settled first observations match {} ({} stack)", o.checked, o.golden_dir.display(), args.stack.name());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Some(Command::Report(args)) => geopredict_harness::report::run(&args),
+        Some(Command::Setup { stack, viewer, ray }) => {
             let env = geopredict_envs::pyenv::ensure(stack)?;
             println!("{} stack ready in {}", stack, env.venv.display());
             if viewer {
                 let venv = geopredict_envs::pyenv::ensure_viewer()?;
                 println!("viewer ready: {}", venv.join("bin").join("rerun").display());
+            }
+            if ray {
+                let venv = geopredict_envs::pyenv::ensure_ray()?;
+                println!("ray ready: {}", venv.join("bin").join("python").display());
             }
             Ok(ExitCode::SUCCESS)
         }

@@ -77,6 +77,15 @@ pub struct RunInfo {
     pub init_states_hash: Option<String>,
     pub created: String,
     pub command: Vec<String>,
+    /// `--shard i/n`: which part of which plan this folder holds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<crate::shard::ShardInfo>,
+    /// A `merge` output: the folders it was made from.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub merged_from: Vec<crate::merge::MergedSource>,
+    /// A partial merge: the plan's shards it did not have, as `i/n`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub missing_shards: Vec<String>,
 }
 
 pub const EPISODES_FILE: &str = "episodes.jsonl";
@@ -248,6 +257,20 @@ fn lock_folder(dir: &Path) -> Result<File> {
     Ok(file)
 }
 
+/// Refuses a folder a live run is writing (its `.lock` is held), for readers that need a
+/// finished folder (`merge`); reads the lock without taking over the folder.
+pub fn check_not_being_written(dir: &Path) -> Result<()> {
+    let path = dir.join(LOCK_FILE);
+    let Ok(file) = File::open(&path) else { return Ok(()) };
+    match file.try_lock_shared() {
+        Err(fs::TryLockError::WouldBlock) => {
+            let holder = fs::read_to_string(&path).unwrap_or_default();
+            bail!("a geopredict-eval run (pid {}) is still writing to {}; wait for it to finish", holder.trim(), dir.display())
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Moves a torn last line of episodes.jsonl to episodes.jsonl.torn and cuts it off: the
 /// episode it began to record runs again.
 fn set_aside_torn(dir: &Path, at: u64, line: &str) -> Result<()> {
@@ -282,7 +305,15 @@ fn check_same_inputs(dir: &Path, old: &RunInfo, new: &RunInfo) -> Result<()> {
         bail!("{} holds results of the {} Python stack, not {}; choose another --out", dir.display(), old.python_stack, new.python_stack);
     }
     differs("checkpoint content (sha256)", &old.checkpoint_hash, &new.checkpoint_hash)?;
-    differs("init-states file (sha256)", &old.init_states_hash, &new.init_states_hash)
+    differs("init-states file (sha256)", &old.init_states_hash, &new.init_states_hash)?;
+    if old.shard != new.shard {
+        let show = |s: &Option<crate::shard::ShardInfo>| match s {
+            Some(s) => format!("shard {}/{} of plan {}", s.index, s.count, s.plan_sha),
+            None => "a whole plan (no --shard)".into(),
+        };
+        bail!("{} holds {}, this run is {}; choose another --out", dir.display(), show(&old.shard), show(&new.shard));
+    }
+    Ok(())
 }
 
 /// Refuses a worker whose package versions differ from those the folder's episodes ran with.
@@ -353,7 +384,7 @@ pub(crate) mod tests {
         }
     }
 
-    fn info(hash: &str, policy: &str) -> RunInfo {
+    pub(crate) fn info(hash: &str, policy: &str) -> RunInfo {
         RunInfo {
             harness_version: "0".into(),
             git_revision: "x".into(),
@@ -367,6 +398,9 @@ pub(crate) mod tests {
             init_states_hash: None,
             created: "now".into(),
             command: vec![],
+            shard: None,
+            merged_from: vec![],
+            missing_shards: vec![],
         }
     }
 

@@ -142,11 +142,22 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
         init_states_hash: spec.init_states.as_ref().map(|p| files_hash(std::slice::from_ref(p))).transpose()?,
         created: crate::stamp::utc_iso(crate::stamp::unix_now()),
         command: std::env::args().collect(),
+        shard: None,
+        merged_from: Vec::new(),
+        missing_shards: Vec::new(),
     })
 }
 
 pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
-    let plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.first_trial..spec.first_trial + spec.trials, spec.init_states.as_ref())?;
+    let mut plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.first_trial..spec.first_trial + spec.trials, spec.init_states.as_ref())?;
+    let shard = match spec.shard {
+        Some(s) => {
+            let (part, info) = crate::shard::select(plan, s, spec.protocol.wait_steps as usize)?;
+            plan = part;
+            Some(info)
+        }
+        None => None,
+    };
     let (mut policy, served_hash) = match spec.expert {
         Some(_) => (None, None),
         None => {
@@ -160,6 +171,7 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         (None, None) => unreachable!("no policy and no expert"),
     };
     let mut info = run_info(spec, &id)?;
+    info.shard = shard;
     if served_hash.is_some() {
         info.checkpoint_hash = served_hash;
     }
