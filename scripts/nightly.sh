@@ -12,6 +12,8 @@
 #   NIGHTLY_SHARDS  run as this many shards on Ray (envs/python/tools/ray_eval.py; RAY_ADDRESS
 #                   picks the cluster, none starts a local instance); default 1: this machine
 #   NIGHTLY_ARGS    more geopredict-eval arguments (e.g. "--trials 10" for a quick night)
+#   NIGHTLY_PREFLIGHT_ARGS  more preflight arguments (e.g. "--trials 5": the first 5 init
+#                   states of each task instead of all 50)
 # Rerunning on the same date resumes that night's run.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,6 +23,7 @@ dir="${NIGHTLY_DIR:-results/nightly}"
 suite="${NIGHTLY_SUITE:-libero}"
 shards="${NIGHTLY_SHARDS:-1}"
 read -r -a extra <<< "${NIGHTLY_ARGS:-}"
+read -r -a preflight_extra <<< "${NIGHTLY_PREFLIGHT_ARGS:-}"
 if [ $# -eq 0 ]; then
     set -- --policy geopredict --checkpoint checkpoints/geopredict-small-libero-object
 fi
@@ -35,7 +38,7 @@ for d in $(ls -d "$dir"/20??-??-?? 2>/dev/null | sort); do
     if [ "$d" != "$night" ] && [ -f "$d/summary.json" ]; then previous="$d"; fi
 done
 
-"$bin" preflight --suite "$suite"
+"$bin" preflight --suite "$suite" "${preflight_extra[@]}"
 if [ "$shards" -gt 1 ]; then
     "$bin" setup --ray
     if [ -e "$night" ]; then

@@ -99,6 +99,26 @@ pub struct Merged {
     pub missing_shards: Vec<String>,
 }
 
+/// The folders' Rerun recordings and videos, hard-linked (copied across filesystems) into the
+/// merged folder, so its failures can be opened from it. Names are per episode, so a name
+/// already there is the same episode and is skipped.
+fn bring_media(from: &Path, out: &Path) -> Result<()> {
+    for sub in ["recordings", "videos"] {
+        let Ok(entries) = std::fs::read_dir(from.join(sub)) else { continue };
+        std::fs::create_dir_all(out.join(sub))?;
+        for entry in entries.flatten() {
+            let dest = out.join(sub).join(entry.file_name());
+            if dest.exists() || !entry.path().is_file() {
+                continue;
+            }
+            if std::fs::hard_link(entry.path(), &dest).is_err() {
+                std::fs::copy(entry.path(), &dest).with_context(|| format!("copying {} into {}", entry.path().display(), out.display()))?;
+            }
+        }
+    }
+    Ok(())
+}
+
 pub fn run(args: &MergeArgs) -> Result<Merged> {
     let out = &args.out;
     if out.exists() && std::fs::read_dir(out).map(|mut d| d.next().is_some()).unwrap_or(true) {
@@ -115,6 +135,9 @@ pub fn run(args: &MergeArgs) -> Result<Merged> {
             bail!("OUT {} is also an input; choose a new OUT folder", out.display());
         }
         let info = read_run_info(dir)?.with_context(|| format!("{} has no run.json: not a geopredict-eval run folder", dir.display()))?;
+        if dir.join(crate::dataset::DATASET_FILE).exists() {
+            bail!("{} is a dataset (`record` output): datasets are not merged; pass each folder to `train --data` instead", dir.display());
+        }
         records::check_not_being_written(dir)?;
         let records = read_records(dir)?;
         inputs.push(Input { dir: dir.clone(), info, records });
@@ -230,6 +253,9 @@ pub fn run(args: &MergeArgs) -> Result<Merged> {
         }
     }
     drop(run_dir);
+    for input in &inputs {
+        bring_media(&input.dir, out)?;
+    }
     let summary = crate::run::write_summary(out)?;
     Ok(Merged { summary, episodes: written, missing, missing_shards })
 }
@@ -268,6 +294,8 @@ mod tests {
         b.shard = Some(shard(2, &all[2..], &all));
         let s1 = folder(tmp.path(), "s1", &a, &[record(0, 1, false), record(0, 0, true)]);
         let s2 = folder(tmp.path(), "s2", &b, &[record(1, 0, true)]);
+        std::fs::create_dir_all(s1.join("recordings")).unwrap();
+        std::fs::write(s1.join("recordings/libero-object_task00_init01.rrd"), b"rrd").unwrap();
 
         // Shard 2 alone: refused, naming the missing shard; with --allow-partial it merges.
         let out = tmp.path().join("partial");
@@ -284,6 +312,7 @@ mod tests {
         assert_eq!((m.summary.overall.successes, m.summary.overall.trials), (2, 3));
         let merged = read_run_info(&out).unwrap().unwrap();
         assert!(merged.shard.is_none() && merged.merged_from.len() == 2);
+        assert_eq!(std::fs::read(out.join("recordings/libero-object_task00_init01.rrd")).unwrap(), b"rrd", "recordings come along");
 
         // Nothing overwritten: an existing OUT is refused.
         let err = run(&args(&out, &[&s1, &s2], false)).unwrap_err().to_string();

@@ -245,6 +245,15 @@ pub fn build(args: &ReportArgs) -> Result<Report> {
     })
 }
 
+/// A p-value for people: three decimals, or two significant digits below 0.001.
+fn fmt_p(p: f64) -> String {
+    if p < 1e-3 {
+        format!("{p:.1e}")
+    } else {
+        format!("{p:.3}")
+    }
+}
+
 fn pct(r: &Row) -> String {
     format!("{:.1}", r.success_pct)
 }
@@ -261,7 +270,7 @@ impl Report {
                     Some(t) => format!("{} task {t}", r.ours.suite),
                     None => r.ours.suite.clone(),
                 };
-                format!("{what} {:+.1} points (lost {}, gained {}, p = {:.3})", b.delta_pct, b.lost, b.gained, b.p_adjusted)
+                format!("{what} {:+.1} points (lost {}, gained {}, p = {})", b.delta_pct, b.lost, b.gained, fmt_p(b.p_adjusted))
             })
             .collect()
     }
@@ -336,7 +345,7 @@ impl Report {
             } else {
                 ""
             };
-            s.push_str(&format!(" {:.1} | {:+.1} (n = {}) | {} / {} | {:.3} | {flag} |", b.baseline_pct, b.delta_pct, b.n, b.lost, b.gained, b.p_adjusted));
+            s.push_str(&format!(" {:.1} | {:+.1} (n = {}) | {} / {} | {} | {flag} |", b.baseline_pct, b.delta_pct, b.n, b.lost, b.gained, fmt_p(b.p_adjusted)));
         }
         s
     }
