@@ -136,6 +136,17 @@ pub fn ensure_ray() -> Result<PathBuf> {
     Ok(venv)
 }
 
+/// The real SentencePiece library (PyPI `sentencepiece`), which tests/tokenizer.rs checks our
+/// tokenizer against.
+pub const SENTENCEPIECE_LOCK: &str = include_str!("../python/requirements-sentencepiece.txt");
+
+/// The venv holding `sentencepiece`, installed on first use.
+pub fn ensure_sentencepiece() -> Result<PathBuf> {
+    let venv = venv_base().join("sentencepiece");
+    ensure_venv("sentencepiece", SENTENCEPIECE_LOCK, &venv, false)?;
+    Ok(venv)
+}
+
 /// Returns the stack's venv, installing it (and the EGL packages) first if needed.
 /// Safe to call from several processes at once: installs are serialised by a file lock.
 pub fn ensure(stack: Stack) -> Result<PythonEnv> {

@@ -93,6 +93,21 @@ pub enum PolicyCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Print, for each TEXT, a JSON line {"text", "ids"} with exactly what SentencePiece's
+    /// `encode(TEXT)` gives (no BOS, no cleaning); with --prompt, the pi0 prompt openpi builds
+    /// (cleaned, BOS, text, "\n", padded to --max-len) as "ids" and "mask".
+    Tokenize {
+        /// A SentencePiece .model file (PaliGemma's `paligemma_tokenizer.model`, or a checkpoint's).
+        #[arg(long)]
+        tokenizer: PathBuf,
+        #[arg(long)]
+        prompt: bool,
+        /// Prompt length openpi pads to (pi0: 48).
+        #[arg(long, default_value_t = 48)]
+        max_len: usize,
+        #[arg(required = true, num_args = 1..)]
+        text: Vec<String>,
+    },
 }
 
 #[derive(Debug, Clone, Args)]

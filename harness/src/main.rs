@@ -107,6 +107,19 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             println!("wrote {} (pi0 weights + GeoPredict tensors from seed {seed})", out_dir.display());
             Ok(ExitCode::SUCCESS)
         }
+        Some(Command::Policy(PolicyCommand::Tokenize { tokenizer, prompt, max_len, text })) => {
+            let tok = geopredict_policy::tokenizer::Tokenizer::from_file(&tokenizer)?;
+            for t in &text {
+                let line = if prompt {
+                    let (ids, mask) = tok.tokenize_prompt(t, max_len);
+                    serde_json::json!({"text": t, "ids": ids, "mask": mask})
+                } else {
+                    serde_json::json!({"text": t, "ids": tok.encode(t)})
+                };
+                println!("{line}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
         Some(Command::Worker { stack, venv }) => {
             geopredict_envs::worker::run(&geopredict_envs::pyenv::PythonEnv { stack, venv })?;
             Ok(ExitCode::SUCCESS)

@@ -1,10 +1,22 @@
-//! PaliGemma prompt tokenizer: a minimal reader for SentencePiece `.model` files (BPE with
-//! byte fallback, which is what Gemma/PaliGemma ship) that works offline, plus openpi's prompt
-//! cleaning and 48-token padding.
+//! PaliGemma prompt tokenizer: a reader for SentencePiece `.model` files that encodes as
+//! SentencePiece's BPE does (what Gemma/PaliGemma ship), offline, plus openpi's prompt cleaning
+//! and padding.
 //!
-//! Only the fields pi0 needs are decoded from the protobuf: the pieces (text, score, type),
-//! the trainer's model type / byte fallback / special ids, and the normalizer's
-//! `add_dummy_prefix`. Unigram models are refused rather than tokenized wrongly.
+//! SentencePiece's semantics, as its `normalizer.cc` and `bpe_model.cc` define them:
+//! * normalise: drop leading spaces, collapse runs and drop trailing ones when
+//!   `remove_extra_whitespaces`; prepend a space when `add_dummy_prefix` (non-empty input);
+//!   spaces become `▁` when `escape_whitespaces`. Only the identity normaliser (no precompiled
+//!   character map, as Gemma's) is supported; others are refused rather than tokenized wrongly;
+//! * split into symbols: at each position the longest user-defined piece (frozen: never merged),
+//!   else one character;
+//! * merge: repeatedly the adjacent unfrozen pair whose concatenation is a piece (normal,
+//!   user-defined or unused) with the highest score, leftmost on ties;
+//! * emit: a piece's id; an unused piece is split back into the pieces it was merged from; an
+//!   unknown symbol becomes its UTF-8 byte pieces with byte fallback, else `<unk>` (one per
+//!   run of unknown symbols).
+//!
+//! Digit splitting and whitespace splitting are training-time rules: they shape the vocabulary,
+//! and encoding needs nothing more. Unigram models are refused.
 
 use anyhow::{anyhow, bail, ensure, Result};
 use std::collections::HashMap;
@@ -16,15 +28,25 @@ pub const TOKENIZER_FILES: &[&str] = &["tokenizer.model", "paligemma_tokenizer.m
 const NORMAL: i32 = 1;
 const UNKNOWN: i32 = 2;
 const CONTROL: i32 = 3;
+const USER_DEFINED: i32 = 4;
+const UNUSED: i32 = 5;
 const BYTE: i32 = 6;
+
+const SPACE: char = '\u{2581}';
 
 #[derive(Debug, Clone)]
 pub struct Tokenizer {
-    ids: HashMap<String, (u32, f32)>,
+    /// Pieces BPE may form and emit (normal, user-defined, unused): text -> (id, score, kind).
+    pieces: HashMap<String, (u32, f32, i32)>,
+    /// User-defined pieces by first character, longest first.
+    user_defined: HashMap<char, Vec<String>>,
     byte_ids: [Option<u32>; 256],
+    byte_fallback: bool,
     unk_id: u32,
     bos_id: u32,
     add_dummy_prefix: bool,
+    remove_extra_whitespaces: bool,
+    escape_whitespaces: bool,
     /// Number of pieces: every id the tokenizer can emit is below this.
     vocab_size: usize,
 }
@@ -104,7 +126,11 @@ impl Tokenizer {
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let mut pieces = Vec::new();
-        let (mut model_type, mut unk_id, mut bos_id, mut add_dummy_prefix) = (1u64, 0u64, 1u64, true);
+        let (mut model_type, mut unk_id, mut bos_id) = (1u64, 0u64, 1u64);
+        let (mut byte_fallback, mut treat_whitespace_as_suffix) = (false, false);
+        // NormalizerSpec defaults (sentencepiece_model.proto).
+        let (mut add_dummy_prefix, mut remove_extra_whitespaces, mut escape_whitespaces) = (true, true, true);
+        let (mut normalizer, mut charsmap_len) = (String::new(), 0usize);
         let mut r = Reader { buf: bytes, pos: 0 };
         while let Some((field, _, payload, _)) = r.field()? {
             let mut sub = Reader { buf: payload, pos: 0 };
@@ -125,6 +151,8 @@ impl Tokenizer {
                     while let Some((f, _, _, v)) = sub.field()? {
                         match f {
                             3 => model_type = v,
+                            24 => treat_whitespace_as_suffix = v != 0,
+                            35 => byte_fallback = v != 0,
                             40 => unk_id = v,
                             41 => bos_id = v,
                             _ => {}
@@ -132,9 +160,14 @@ impl Tokenizer {
                     }
                 }
                 3 => {
-                    while let Some((f, _, _, v)) = sub.field()? {
-                        if f == 3 {
-                            add_dummy_prefix = v != 0;
+                    while let Some((f, _, b, v)) = sub.field()? {
+                        match f {
+                            1 => normalizer = String::from_utf8_lossy(b).into_owned(),
+                            2 => charsmap_len = b.len(),
+                            3 => add_dummy_prefix = v != 0,
+                            4 => remove_extra_whitespaces = v != 0,
+                            5 => escape_whitespaces = v != 0,
+                            _ => {}
                         }
                     }
                 }
@@ -143,20 +176,52 @@ impl Tokenizer {
         }
         ensure!(!pieces.is_empty(), "no pieces (not a SentencePiece model?)");
         ensure!(model_type == 2, "only SentencePiece BPE models are supported (model_type {model_type})");
+        ensure!(
+            charsmap_len == 0,
+            "its normaliser {normalizer:?} maps characters (a precompiled charsmap); only the identity normaliser (Gemma's and PaliGemma's) is supported"
+        );
+        ensure!(!treat_whitespace_as_suffix, "treat_whitespace_as_suffix models are not supported");
         let vocab_size = pieces.len();
-        let mut ids = HashMap::new();
+        let mut map = HashMap::new();
+        let mut user_defined: HashMap<char, Vec<String>> = HashMap::new();
         let mut byte_ids = [None; 256];
         for (i, (text, score, kind)) in pieces.into_iter().enumerate() {
             let id = i as u32;
-            if kind == BYTE {
-                if let Some(hex) = text.strip_prefix("<0x").and_then(|t| t.strip_suffix('>')) {
-                    byte_ids[u8::from_str_radix(hex, 16)? as usize] = Some(id);
+            match kind {
+                BYTE => {
+                    if let Some(hex) = text.strip_prefix("<0x").and_then(|t| t.strip_suffix('>')) {
+                        byte_ids[u8::from_str_radix(hex, 16)? as usize] = Some(id);
+                    }
                 }
-            } else if kind != CONTROL && kind != UNKNOWN {
-                ids.insert(text, (id, score));
+                NORMAL | USER_DEFINED | UNUSED => {
+                    if kind == USER_DEFINED {
+                        if let Some(c) = text.chars().next() {
+                            user_defined.entry(c).or_default().push(text.clone());
+                        }
+                    }
+                    map.entry(text).or_insert((id, score, kind));
+                }
+                _ => {}
             }
         }
-        Ok(Self { ids, byte_ids, unk_id: unk_id as u32, bos_id: bos_id as u32, add_dummy_prefix, vocab_size })
+        for list in user_defined.values_mut() {
+            list.sort_by_key(|p| std::cmp::Reverse(p.len()));
+        }
+        // Files written by earlier versions of our fixture writer carry byte pieces without
+        // the flag; SentencePiece only has byte pieces with byte fallback on.
+        byte_fallback |= byte_ids.iter().any(Option::is_some);
+        Ok(Self {
+            pieces: map,
+            user_defined,
+            byte_ids,
+            byte_fallback,
+            unk_id: unk_id as u32,
+            bos_id: bos_id as u32,
+            add_dummy_prefix,
+            remove_extra_whitespaces,
+            escape_whitespaces,
+            vocab_size,
+        })
     }
 
     pub fn vocab_size(&self) -> usize {
@@ -167,41 +232,103 @@ impl Tokenizer {
         self.bos_id
     }
 
-    /// SentencePiece BPE: start from characters, repeatedly merge the adjacent pair whose
-    /// concatenation is a piece with the highest score (leftmost on ties); leftover
-    /// out-of-vocabulary characters become byte pieces.
-    pub fn encode(&self, text: &str) -> Vec<u32> {
-        let mut norm = text.replace(' ', "\u{2581}");
-        if self.add_dummy_prefix && !norm.is_empty() {
-            norm.insert(0, '\u{2581}');
+    /// SentencePiece's normaliser with the identity rule (see the module docs).
+    fn normalize(&self, text: &str) -> String {
+        let mut chars: Vec<char> = text.chars().collect();
+        if self.remove_extra_whitespaces {
+            let start = chars.iter().position(|&c| c != ' ').unwrap_or(chars.len());
+            chars.drain(..start);
         }
-        let mut syms: Vec<String> = norm.chars().map(|c| c.to_string()).collect();
+        if chars.is_empty() {
+            return String::new();
+        }
+        let space = if self.escape_whitespaces { SPACE } else { ' ' };
+        let mut out = String::with_capacity(text.len() + 3);
+        if self.add_dummy_prefix {
+            out.push(space);
+        }
+        let mut prev_space = self.remove_extra_whitespaces;
+        for c in chars {
+            if c == ' ' {
+                if !prev_space {
+                    out.push(space);
+                }
+                prev_space = self.remove_extra_whitespaces;
+            } else {
+                out.push(c);
+                prev_space = false;
+            }
+        }
+        if self.remove_extra_whitespaces {
+            while out.ends_with(space) {
+                out.pop();
+            }
+        }
+        out
+    }
+
+    /// Symbols of a normalised text: the longest user-defined piece at each position (frozen),
+    /// else one character.
+    fn symbols(&self, norm: &str) -> Vec<(String, bool)> {
+        let mut out = Vec::new();
+        let mut rest = norm;
+        while let Some(c) = rest.chars().next() {
+            let user = self.user_defined.get(&c).and_then(|list| list.iter().find(|p| rest.starts_with(p.as_str())));
+            let len = user.map_or(c.len_utf8(), |p| p.len());
+            out.push((rest[..len].to_string(), user.is_some()));
+            rest = &rest[len..];
+        }
+        out
+    }
+
+    /// Token ids of `text` exactly as SentencePiece's `encode(text)` gives them (no BOS/EOS).
+    pub fn encode(&self, text: &str) -> Vec<u32> {
+        let mut syms = self.symbols(&self.normalize(text));
+        // Unused pieces formed by a merge, and the two symbols they were made from.
+        let mut rev_merge: HashMap<String, (String, String)> = HashMap::new();
         loop {
             let mut best: Option<(usize, f32)> = None;
             for i in 0..syms.len().saturating_sub(1) {
-                let cat = format!("{}{}", syms[i], syms[i + 1]);
-                if let Some(&(_, score)) = self.ids.get(&cat) {
+                if syms[i].1 || syms[i + 1].1 {
+                    continue;
+                }
+                let cat = format!("{}{}", syms[i].0, syms[i + 1].0);
+                if let Some(&(_, score, _)) = self.pieces.get(&cat) {
                     if best.is_none_or(|(_, s)| score > s) {
                         best = Some((i, score));
                     }
                 }
             }
             let Some((i, _)) = best else { break };
-            let right = syms.remove(i + 1);
-            syms[i].push_str(&right);
+            let (right, _) = syms.remove(i + 1);
+            let left = std::mem::take(&mut syms[i].0);
+            let merged = format!("{left}{right}");
+            if self.pieces.get(&merged).is_some_and(|p| p.2 == UNUSED) {
+                rev_merge.insert(merged.clone(), (left, right));
+            }
+            syms[i].0 = merged;
         }
         let mut out = Vec::with_capacity(syms.len());
-        for s in syms {
-            match self.ids.get(&s) {
-                Some(&(id, _)) => out.push(id),
-                None => {
-                    for b in s.bytes() {
-                        out.push(self.byte_ids[b as usize].unwrap_or(self.unk_id));
-                    }
-                }
-            }
+        for (s, _) in &syms {
+            self.emit(s, &rev_merge, &mut out);
         }
         out
+    }
+
+    fn emit(&self, piece: &str, rev_merge: &HashMap<String, (String, String)>, out: &mut Vec<u32>) {
+        match self.pieces.get(piece) {
+            Some(&(_, _, UNUSED)) if rev_merge.contains_key(piece) => {
+                let (l, r) = &rev_merge[piece];
+                self.emit(l, rev_merge, out);
+                self.emit(r, rev_merge, out);
+            }
+            Some(&(id, _, _)) => out.push(id),
+            None if self.byte_fallback => out.extend(piece.bytes().map(|b| self.byte_ids[b as usize].unwrap_or(self.unk_id))),
+            // Without byte fallback a run of unknown symbols is one <unk>, as SentencePiece
+            // gives it (only unknown symbols emit <unk>).
+            None if out.last() == Some(&self.unk_id) => {}
+            None => out.push(self.unk_id),
+        }
     }
 
     /// openpi PaligemmaTokenizer: `encode(clean(prompt), bos) + encode("\n")`, right-padded
@@ -280,11 +407,14 @@ pub mod fixture {
         }
         let mut trainer = Vec::new();
         field_varint(3, 2, &mut trainer); // BPE
+        field_varint(35, 1, &mut trainer); // byte_fallback, which byte pieces need
         field_varint(40, 3, &mut trainer);
         field_varint(41, 2, &mut trainer);
         field_bytes(2, &trainer, &mut out);
         let mut norm = Vec::new();
+        field_bytes(1, b"identity", &mut norm);
         field_varint(3, 0, &mut norm); // add_dummy_prefix = false, as in Gemma
+        field_varint(4, 0, &mut norm); // remove_extra_whitespaces = false, as in Gemma
         field_bytes(3, &norm, &mut out);
         out
     }
@@ -339,7 +469,7 @@ mod tests {
     #[test]
     fn prompt_is_cleaned_bos_prefixed_newline_terminated_and_padded() {
         let tok = Tokenizer::from_bytes(&tiny_model_bytes()).unwrap();
-        let id = |s: &str| tok.ids[s].0;
+        let id = |s: &str| tok.pieces[s].0;
         assert_eq!(tok.encode("pick up the bowl"), vec![id("pick"), id("▁up"), id("▁the"), id("▁bowl")]);
         let (ids, mask) = tok.tokenize_prompt("  pick_up\nthe bowl ", 8);
         assert_eq!(&ids[..6], &[2, id("pick"), id("▁up"), id("▁the"), id("▁bowl"), id("\n")]);
