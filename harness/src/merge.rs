@@ -72,7 +72,13 @@ fn check_compatible(first: &Input, other: &Input) -> Result<()> {
     let none = || "none".to_string();
     mismatch("init-states files", &a.init_states_hash.clone().unwrap_or_else(none), &b.init_states_hash.clone().unwrap_or_else(none))?;
     if !a.packages.is_empty() && !b.packages.is_empty() && a.packages != b.packages {
-        records::check_same_packages(&other.dir, &a.packages, &b.packages).with_context(|| format!("merging {da} and {db}"))?;
+        let keys: BTreeSet<&String> = a.packages.keys().chain(b.packages.keys()).collect();
+        let diff: Vec<String> = keys
+            .into_iter()
+            .filter(|k| a.packages.get(*k) != b.packages.get(*k))
+            .map(|k| format!("{k} {} vs {}", a.packages.get(k).map_or("none", String::as_str), b.packages.get(k).map_or("none", String::as_str)))
+            .collect();
+        bail!("{da} and {db} ran different package versions ({}): their episodes cannot share a table; merge only runs of one stack", diff.join(", "));
     }
     match (&a.shard, &b.shard) {
         (Some(x), Some(y)) if (x.count, &x.plan_sha) != (y.count, &y.plan_sha) => bail!(
@@ -359,7 +365,14 @@ mod tests {
         let sh = folder(tmp.path(), "sh", &s, &[]);
         let err = run(&args(&tmp.path().join("m4"), &[&base, &sh], false)).unwrap_err().to_string();
         assert!(err.contains("is a shard but"), "{err}");
-        for m in ["m1", "m3", "m4"] {
+        // Another mujoco.
+        let (mut old, mut new) = (info("abc", "zero"), info("abc", "zero"));
+        old.packages.insert("mujoco".into(), "2.3.7".into());
+        new.packages.insert("mujoco".into(), "3.4.0".into());
+        let (p1, p2) = (folder(tmp.path(), "p1", &old, &[]), folder(tmp.path(), "p2", &new, &[]));
+        let err = run(&args(&tmp.path().join("m5"), &[&p1, &p2], false)).unwrap_err().to_string();
+        assert!(err.contains("mujoco 2.3.7 vs 3.4.0"), "{err}");
+        for m in ["m1", "m3", "m4", "m5"] {
             assert!(!tmp.path().join(m).exists(), "{m} written");
         }
     }

@@ -149,7 +149,7 @@ fn paired(ours: &Outcomes, base: &Outcomes, base_row: (usize, usize), keep: impl
     }
 }
 
-/// The paper's Table 2 (LIBERO): method -> benchmark -> success %.
+/// The paper's Table 2 (LIBERO): benchmark (or `average` of the four) -> method -> success %.
 pub fn paper_libero() -> Result<BTreeMap<String, BTreeMap<String, f64>>> {
     let text = include_str!("../../tasks/paper/libero_table2.csv");
     let mut r = csv::Reader::from_reader(text.as_bytes());
@@ -158,9 +158,7 @@ pub fn paper_libero() -> Result<BTreeMap<String, BTreeMap<String, f64>>> {
     for row in r.records() {
         let row = row?;
         for (col, v) in header.iter().zip(row.iter()).skip(1) {
-            if col != "average" {
-                out.entry(col.clone()).or_default().insert(row[0].to_string(), v.parse().with_context(|| format!("paper table value {v:?}"))?);
-            }
+            out.entry(col.clone()).or_default().insert(row[0].to_string(), v.parse().with_context(|| format!("paper table value {v:?}"))?);
         }
     }
     Ok(out)
@@ -221,6 +219,17 @@ pub fn build(args: &ReportArgs) -> Result<Report> {
             ReportRow { ours: r.clone(), baseline, paper: paper.get(&bench).cloned().unwrap_or_default() }
         })
         .collect();
+    // Several suites: an overall row (pooled episodes), beside the paper's four-suite average
+    // when the run holds exactly LIBERO's four suites.
+    if summary.suites.len() > 1 {
+        let base_all = base.as_ref().map_or((0, 0), |(s, _)| (s.overall.successes, s.overall.trials));
+        let baseline = base.as_ref().map(|(_, b)| paired(&ours, b, base_all, |_| true));
+        let four = ["libero_spatial", "libero_object", "libero_goal", "libero_10"];
+        let benches: std::collections::BTreeSet<&str> = benchmark_of.values().map(String::as_str).collect();
+        let is_libero = benches.len() == 4 && four.iter().all(|b| benches.contains(b));
+        let paper = if is_libero { paper.get("average").cloned().unwrap_or_default() } else { BTreeMap::new() };
+        suites.push(ReportRow { ours: summary.overall.clone(), baseline, paper });
+    }
     // Flags: Holm over the task rows, plain alpha on suite rows.
     let ps: Vec<f64> = tasks.iter().filter_map(|t| t.baseline.as_ref().map(|b| b.p_value)).collect();
     let adjusted = holm(&ps);
@@ -561,8 +570,9 @@ mod tests {
         let suite = report.suites[0].baseline.as_ref().unwrap();
         assert_eq!((suite.lost, suite.gained, suite.n), (7, 0, 19));
         assert!(suite.regression);
-        // The paper's LIBERO-object numbers sit beside the suite row.
+        // The paper's LIBERO-object numbers sit beside the suite row; one suite: no overall row.
         assert_eq!(report.suites[0].paper.get("GeoPredict"), Some(&98.2));
+        assert_eq!(report.suites.len(), 1);
         let md = report.markdown();
         assert!(md.contains("**regression**") && md.contains("98.2"), "{md}");
         assert!(report.csv().unwrap().lines().count() == 4);
@@ -572,6 +582,28 @@ mod tests {
         assert!(n.join("report/report.md").exists() && n.join("report/report.json").exists());
         // The same runs the other way round: an improvement, exit 0.
         assert_eq!(run(&args(&b, Some(&n))).unwrap(), ExitCode::SUCCESS);
+    }
+
+    #[test]
+    fn the_four_libero_suites_get_an_overall_row_beside_the_papers_average() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut recs = Vec::new();
+        for (suite, bench) in [("libero-spatial", "libero_spatial"), ("libero-object", "libero_object"), ("libero-goal", "libero_goal"), ("libero-long", "libero_10")] {
+            for i in 0..2 {
+                let mut r = record(0, i, i == 0);
+                (r.suite, r.benchmark) = (suite.into(), bench.into());
+                recs.push(r);
+            }
+        }
+        let run = folder(tmp.path(), "all", &recs);
+        let report = build(&args(&run, Some(&run))).unwrap();
+        assert_eq!(report.suites.len(), 5);
+        let all = &report.suites[4];
+        assert_eq!((all.ours.suite.as_str(), all.ours.successes, all.ours.trials), ("all", 4, 8));
+        assert_eq!(all.paper.get("GeoPredict"), Some(&96.5));
+        assert_eq!(report.suites[3].paper.get("GeoPredict"), Some(&94.0), "libero-long is the paper's libero_10");
+        let b = all.baseline.as_ref().unwrap();
+        assert_eq!((b.n, b.lost, b.gained, b.p_value), (8, 0, 0, 1.0), "a run against itself");
     }
 
     #[test]
