@@ -103,15 +103,20 @@ pub fn venv_dir(stack: Stack) -> PathBuf {
     venv_base().join(stack.name())
 }
 
+/// A tool venv (no simulator, no EGL) `<venv base>/<name>` with `lock` installed on first use.
+fn ensure_tool_venv(name: &str, lock: &str) -> Result<PathBuf> {
+    let venv = venv_base().join(name);
+    ensure_venv(name, lock, &venv, false)?;
+    Ok(venv)
+}
+
 /// The viewer tools' lock: the pip `rerun-sdk` of the Rust `rerun` crate's version (its
 /// `rerun` CLI reads our .rrd files back), apart from the LIBERO stacks because it needs numpy 2.
 pub const VIEWER_LOCK: &str = include_str!("../python/requirements-viewer.txt");
 
 /// The venv holding the `rerun` CLI, installed on first use.
 pub fn ensure_viewer() -> Result<PathBuf> {
-    let venv = venv_base().join("viewer");
-    ensure_venv("viewer", VIEWER_LOCK, &venv, false)?;
-    Ok(venv)
+    ensure_tool_venv("viewer", VIEWER_LOCK)
 }
 
 /// openpi's own client package (`openpi-client` from PyPI, numpy < 2) for the tests and
@@ -120,9 +125,7 @@ pub const OPENPI_CLIENT_LOCK: &str = include_str!("../python/requirements-openpi
 
 /// The venv holding `openpi-client`, installed on first use.
 pub fn ensure_openpi_client() -> Result<PathBuf> {
-    let venv = venv_base().join("openpi-client");
-    ensure_venv("openpi-client", OPENPI_CLIENT_LOCK, &venv, false)?;
-    Ok(venv)
+    ensure_tool_venv("openpi-client", OPENPI_CLIENT_LOCK)
 }
 
 /// Ray (PyPI `ray`, core only) for `envs/python/tools/ray_eval.py`, which runs the shards of
@@ -131,9 +134,7 @@ pub const RAY_LOCK: &str = include_str!("../python/requirements-ray.txt");
 
 /// The venv holding Ray, installed on first use.
 pub fn ensure_ray() -> Result<PathBuf> {
-    let venv = venv_base().join("ray");
-    ensure_venv("ray", RAY_LOCK, &venv, false)?;
-    Ok(venv)
+    ensure_tool_venv("ray", RAY_LOCK)
 }
 
 /// The real SentencePiece library (PyPI `sentencepiece`), which tests/tokenizer.rs checks our
@@ -142,9 +143,7 @@ pub const SENTENCEPIECE_LOCK: &str = include_str!("../python/requirements-senten
 
 /// The venv holding `sentencepiece`, installed on first use.
 pub fn ensure_sentencepiece() -> Result<PathBuf> {
-    let venv = venv_base().join("sentencepiece");
-    ensure_venv("sentencepiece", SENTENCEPIECE_LOCK, &venv, false)?;
-    Ok(venv)
+    ensure_tool_venv("sentencepiece", SENTENCEPIECE_LOCK)
 }
 
 /// Returns the stack's venv, installing it (and the EGL packages) first if needed.
