@@ -157,6 +157,56 @@ fn recorded_dataset_reads_back_replays_and_back_projects_onto_the_table() {
 }
 
 #[test]
+fn dagger_records_the_policys_steps_with_the_experts_labels_and_keeps_failures() {
+    use geopredict_harness::orchestrator::{expert_turn, plan_episodes};
+    use geopredict_harness::protocol::{resolve_suites, Protocol};
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("dagger");
+    let ckpt = geopredict_envs::pyenv::project_root().join("checkpoints/geopredict-small-libero-object");
+    let args = [
+        "record", "--suite", "libero-object", "--tasks", "0", "--episodes", "1", "--max-steps", "30", "--image-size", "64", "--fast-render",
+        "--policy", "geopredict", "--checkpoint", ckpt.to_str().unwrap(), "--expert-labels", "--expert-share", "0.5", "--expert-gain", "0.3",
+        "--rerun", "off", "--out", data.to_str().unwrap(),
+    ];
+    eval_ok(&args);
+    // 30 steps cannot finish the task: the failure is kept, and says so.
+    let rec = &records(&data)[0];
+    assert_eq!((rec["success"].as_bool(), rec["steps"].as_u64()), (Some(false), Some(30)), "{rec}");
+    let info = dataset::read_info(&data).unwrap();
+    assert_eq!(info.episodes.len(), 1);
+    assert!(info.policy.starts_with("geopredict:") && info.policy.contains("+labels:expert:") && info.policy.ends_with(":gain=0.3:share=0.5"), "{}", info.policy);
+    let meta = &info.episodes[0];
+    assert!(!meta.success);
+    let ep = Episode::load(&dataset::episode_path(&data, meta)).unwrap();
+    assert_eq!(ep.steps(), 30);
+
+    // Policy call k runs steps 5k..5k+4: at the expert's turns it executed its own labels
+    // (no noise asked for), at the policy's the executed actions are the policy's, not them.
+    let protocol = Protocol::load("openpi").unwrap();
+    let plan = plan_episodes(&protocol, &resolve_suites("libero-object").unwrap(), Some(&[0]), 0..1, None).unwrap();
+    let turns: Vec<bool> = (0..6u64).map(|k| expert_turn(&plan[0], k, 0.5)).collect();
+    assert!(turns.contains(&true) && turns.contains(&false), "this episode's draws mix both: {turns:?}");
+    for (k, &expert) in turns.iter().enumerate() {
+        let steps = 5 * k..5 * k + 5;
+        let same = steps.clone().all(|t| ep.action[t] == ep.action_label[t]);
+        let differ = steps.clone().all(|t| ep.action[t] != ep.action_label[t]);
+        assert!(if expert { same } else { differ }, "call {k} (expert's turn: {expert}): {:?} vs {:?}", &ep.action[steps.clone()], &ep.action_label[steps]);
+    }
+    // The labels are the expert's commands: arm within [-1, 1], the gripper fully open or closed.
+    assert!(ep.action_label.iter().all(|l| l[..6].iter().all(|v| v.abs() <= 1.0) && l[6].abs() == 1.0));
+
+    // The file's executed actions replay to the frames it holds (what the policy did is what
+    // was recorded), and to the same outcome.
+    let path = dataset::episode_path(&data, meta);
+    let out = python_tool("read_dataset.py", &[path.to_str().unwrap(), "--replay"]);
+    let replay: Value = serde_json::from_str(String::from_utf8(out.stdout).unwrap().lines().last().unwrap()).unwrap();
+    assert_eq!((replay["steps"].as_u64(), replay["success"].as_bool()), (Some(30), Some(false)), "{replay}");
+    for key in ["keypoints", "eef_pos", "joint_pos", "depth"] {
+        assert!(replay["max_abs_diff"][key].as_f64().unwrap() < 1e-6, "{key}: {replay}");
+    }
+}
+
+#[test]
 fn libero_hdf5_demonstrations_import_with_their_states_and_actions() {
     let tmp = tempfile::tempdir().unwrap();
     // Named as LIBERO names its files; the task is found from the file's bddl_file_name.

@@ -189,6 +189,18 @@ class LiberoTaskEnv:
         done = self.step(executed)
         return done, np.asarray(label, dtype=np.float64), np.asarray(executed, dtype=np.float64), phase
 
+    def expert_label_step(self, action):
+        """Executes `action` (a policy's) after the expert chose its own for the same state
+        (DAgger): (done, label, executed, phase). The expert's plan follows the states the
+        policy's actions lead to, so its label is what it would do where the policy went."""
+        if self.expert is None:
+            raise RuntimeError("labelled step without an expert: the reset did not ask for one")
+        phase = self.expert.phase
+        label, _ = self.expert.act()
+        action = np.asarray(action, dtype=np.float64)
+        done = self.step(action)
+        return done, np.asarray(label, dtype=np.float64), action, phase
+
     def load_demo(self, path, demo_index):
         """(name, states [T, D], actions [T, 7]) of one demo of a LIBERO HDF5 file."""
         import h5py

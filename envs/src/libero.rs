@@ -114,6 +114,15 @@ impl<'py> LiberoEnv<'py> {
         Ok((done, ExpertStep { label: vec_n(&label)?, executed: vec_n(&executed)?, phase }))
     }
 
+    /// Executes `action` while the expert labels the state it was taken in (DAgger).
+    pub fn expert_label_step(&self, action: &[f64]) -> Result<(bool, ExpertStep)> {
+        let py = self.env.py();
+        let a = numpy::PyArray1::from_slice(py, action);
+        let r = self.env.call_method1("expert_label_step", (a,)).map_err(|e| py_error(py, e))?;
+        let (done, label, executed, phase): (bool, Bound<'_, PyAny>, Bound<'_, PyAny>, String) = r.extract()?;
+        Ok((done, ExpertStep { label: vec_n(&label)?, executed: vec_n(&executed)?, phase }))
+    }
+
     /// One demo of a LIBERO HDF5 file: its name, recorded states and actions.
     pub fn load_demo(&self, file: &std::path::Path, demo_index: usize) -> Result<(String, Vec<Vec<f64>>, Vec<[f64; 7]>)> {
         let py = self.env.py();

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 4;
+pub const WORKER_PROTOCOL_VERSION: u32 = 5;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,6 +75,9 @@ pub enum StepActions {
     Given(Vec<Vec<f64>>),
     /// The episode's expert chooses each of the next `steps` actions from the state it sees.
     Expert { steps: u32 },
+    /// Execute these (a policy's), in order, while the episode's expert labels each state
+    /// they are taken in with the action it would take (DAgger).
+    Labelled(Vec<Vec<f64>>),
 }
 
 /// Execute actions in order, stopping early at the first `done`.
@@ -142,7 +145,8 @@ pub struct Stepped {
     pub obs: Observation,
     /// With `observe_each_step`: the observations after each earlier step, in order.
     pub intermediate: Vec<Observation>,
-    /// With [`StepActions::Expert`]: what the expert did at each step run, in order.
+    /// With [`StepActions::Expert`] or [`StepActions::Labelled`]: the expert's label and the
+    /// executed action of each step run, in order.
     pub expert: Vec<ExpertStep>,
 }
 

@@ -117,7 +117,7 @@ fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
     let mut intermediate = Vec::new();
     let mut expert = Vec::new();
     let n = match &req.actions {
-        StepActions::Given(actions) => actions.len(),
+        StepActions::Given(actions) | StepActions::Labelled(actions) => actions.len(),
         StepActions::Expert { steps } => *steps as usize,
     };
     for i in 0..n {
@@ -125,6 +125,11 @@ fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
             StepActions::Given(actions) => e.step(&actions[i])?,
             StepActions::Expert { .. } => {
                 let (done, step) = e.expert_step()?;
+                expert.push(step);
+                done
+            }
+            StepActions::Labelled(actions) => {
+                let (done, step) = e.expert_label_step(&actions[i])?;
                 expert.push(step);
                 done
             }

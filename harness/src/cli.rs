@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use geopredict_envs::pyenv::Stack;
 
-use crate::orchestrator::{ExpertSettings, FaultPolicy};
+use crate::orchestrator::{ExpertSettings, FaultPolicy, Labeller};
 use crate::protocol::{resolve_suites, Protocol, Suite};
 use crate::recording::{KeepMax, KeepRecordings};
 
@@ -296,6 +296,15 @@ pub struct RecordArgs {
     /// Square render size of the recorded cameras (LIBERO's own demonstrations: 128).
     #[arg(long, default_value_t = 128)]
     pub image_size: usize,
+    /// DAgger: the `--policy` (pi0, geopredict or ws://) acts and the scripted expert labels
+    /// every state it reaches with the action it would take there (`--expert-*` set that
+    /// expert); failed episodes are kept too, since their labels show the way back.
+    #[arg(long)]
+    pub expert_labels: bool,
+    /// With --expert-labels: the share of policy calls (seeded per episode and call) at which
+    /// the expert acts instead, for its 5 steps (DAgger's beta; 0: the policy alone).
+    #[arg(long, default_value_t = 0.0)]
+    pub expert_share: f64,
 }
 
 impl RecordArgs {
@@ -311,7 +320,29 @@ impl RecordArgs {
         }
         let mut args = RunArgs { trials: self.episodes.or(self.run.trials), ..self.run.clone() };
         args.policy = Some(args.policy.unwrap_or_else(|| "expert".into()));
+        if !self.expert_labels && self.expert_share != 0.0 {
+            bail!("--expert-share is for --expert-labels");
+        }
+        let labeller = if self.expert_labels {
+            if matches!(args.policy.as_deref(), Some("expert" | "zero" | "zero-predicting")) {
+                bail!("--expert-labels labels another policy's episodes: pass --policy geopredict|pi0 --checkpoint DIR (or ws://HOST:PORT)");
+            }
+            if !(0.0..=1.0).contains(&self.expert_share) {
+                bail!("--expert-share must be between 0 and 1 (the share of policy calls the expert takes)");
+            }
+            let expert = ExpertSettings { noise_std: args.expert_noise, randomize: args.expert_randomize, gain: args.expert_gain };
+            // The expert flags configure the labeller here; the policy check below is for the actor.
+            (args.expert_noise, args.expert_randomize, args.expert_gain) = (0.0, false, 1.0);
+            check_expert_settings(&expert)?;
+            Some(Labeller { expert, expert_share: self.expert_share })
+        } else {
+            None
+        };
         let mut spec = args.lower()?;
+        if let Some(l) = &labeller {
+            crate::expert::check_covered(&spec.suites, spec.tasks.as_deref())?;
+            spec.labeller = Some(*l);
+        }
         spec.protocol.render_size = self.image_size;
         spec.record = true;
         Ok(spec)
@@ -367,6 +398,8 @@ pub struct RunSpec {
     pub out: PathBuf,
     /// With `--policy expert`.
     pub expert: Option<ExpertSettings>,
+    /// With `record --expert-labels`: the expert that labels the policy's episodes.
+    pub labeller: Option<Labeller>,
     /// `geopredict-eval record`: keep a dataset of the successful episodes in `out`.
     pub record: bool,
     /// Worker deadlines, retries and recycling (they never change results, only robustness).
@@ -374,6 +407,17 @@ pub struct RunSpec {
     /// With `--policy ws://..`.
     pub server: Option<crate::openpi_ws::client::ClientSettings>,
     pub shard: Option<crate::shard::Shard>,
+}
+
+/// Refuses expert settings outside their ranges, in one line each.
+fn check_expert_settings(e: &ExpertSettings) -> Result<()> {
+    if !(e.gain > 0.0 && e.gain <= 1.0) {
+        bail!("--expert-gain must be in (0, 1] (1 is the default, fastest expert)");
+    }
+    if !(0.0..=1.0).contains(&e.noise_std) {
+        bail!("--expert-noise must be between 0 and 1 (a std in action units)");
+    }
+    Ok(())
 }
 
 pub const POLICIES: [&str; 5] = ["zero", "zero-predicting", "expert", "pi0", "geopredict"];
@@ -453,13 +497,10 @@ impl RunArgs {
         }
         let expert = (policy == "expert").then_some(ExpertSettings { noise_std: self.expert_noise, randomize: self.expert_randomize, gain: self.expert_gain });
         if expert.is_none() && (self.expert_noise != 0.0 || self.expert_randomize || self.expert_gain != 1.0) {
-            bail!("--expert-noise, --expert-randomize and --expert-gain need --policy expert");
+            bail!("--expert-noise, --expert-randomize and --expert-gain need --policy expert (or record --expert-labels)");
         }
-        if !(self.expert_gain > 0.0 && self.expert_gain <= 1.0) {
-            bail!("--expert-gain must be in (0, 1] (1 is the default, fastest expert)");
-        }
-        if !(0.0..=1.0).contains(&self.expert_noise) {
-            bail!("--expert-noise must be between 0 and 1 (a std in action units)");
+        if let Some(e) = &expert {
+            check_expert_settings(e)?;
         }
         if expert.is_some() {
             crate::expert::check_covered(&suites, tasks.as_deref())?;
@@ -511,6 +552,7 @@ impl RunArgs {
             predicted_depth: self.predicted_depth,
             out,
             expert,
+            labeller: None,
             record: false,
             faults,
             server,
@@ -665,6 +707,20 @@ mod tests {
         assert_eq!((spec.trials, spec.protocol.render_size), (3, 128));
         assert!(record(&[]).unwrap_err().to_string().contains("needs --out"));
         assert!(record(&["--out", "d", "--no-render"]).unwrap_err().to_string().contains("--no-render"));
+
+        // DAgger: the policy acts, the expert (with the --expert-* settings) labels.
+        let dagger = record(&["--out", "d", "--policy", "geopredict", "--checkpoint", "c", "--expert-labels", "--expert-share", "0.25", "--expert-gain", "0.3"]).unwrap();
+        assert_eq!(dagger.expert, None);
+        let expert = ExpertSettings { noise_std: 0.0, randomize: false, gain: 0.3 };
+        assert_eq!(dagger.labeller, Some(Labeller { expert, expert_share: 0.25 }));
+        assert_eq!(spec.labeller, None);
+        let err = |a: &[&str]| record(a).unwrap_err().to_string();
+        assert!(err(&["--out", "d", "--expert-labels"]).contains("--expert-labels labels another policy's episodes"));
+        assert!(err(&["--out", "d", "--policy", "zero", "--expert-labels"]).contains("--policy geopredict|pi0"));
+        assert!(err(&["--out", "d", "--expert-share", "0.5"]).contains("--expert-share is for --expert-labels"));
+        assert!(err(&["--out", "d", "--policy", "pi0", "--checkpoint", "c", "--expert-labels", "--expert-share", "1.5"]).contains("between 0 and 1"));
+        assert!(err(&["--out", "d", "--policy", "pi0", "--checkpoint", "c", "--expert-labels", "--expert-gain", "2"]).contains("--expert-gain must be in (0, 1]"));
+        assert!(err(&["--out", "d", "--policy", "pi0", "--checkpoint", "c", "--expert-noise", "0.1"]).contains("need --policy expert"));
     }
 
     #[test]

@@ -6,7 +6,7 @@
 //!
 //! | file | what |
 //! |---|---|
-//! | `episodes/<suite>_task<TT>_init<II>.safetensors` | one kept (successful) episode, tensors below |
+//! | `episodes/<suite>_task<TT>_init<II>.safetensors` | one kept episode (a success; with `--expert-labels` any episode), tensors below |
 //! | `dataset.json` | format, cameras, image size, control rate, and the episode list (rebuilt from the files after every run) |
 //!
 //! Tensors of an episode of `T` steps (frame t is the observation before action t; all images
@@ -67,6 +67,14 @@ pub struct EpisodeMeta {
     pub bytes: u64,
     /// `harness` (recorded closed loop) or `libero-hdf5:<file>#<demo>` (imported).
     pub source: String,
+    /// Whether the episode ended in success; only `record --expert-labels` keeps failures
+    /// (their labels are the expert's way back), so a dataset without the field held successes.
+    #[serde(default = "kept_success")]
+    pub success: bool,
+}
+
+fn kept_success() -> bool {
+    true
 }
 
 /// `dataset.json`.
@@ -111,6 +119,7 @@ impl Buffer {
             cameras: first.cameras.iter().map(|c| c.name.clone()).collect(),
             bytes: 0,
             source: "harness".into(),
+            success: true,
         };
         Self { meta, obs: vec![first.clone()], actions: Vec::new(), labels: Vec::new() }
     }
@@ -148,9 +157,11 @@ impl DatasetWriter {
         self.running.remove(&id);
     }
 
-    /// Writes a finished successful episode; returns its metadata.
-    pub fn keep(&mut self, id: u64) -> Result<EpisodeMeta> {
-        let b = self.running.remove(&id).context("dataset: finished an episode that never started")?;
+    /// Writes a finished episode kept for training (a success, or a labelled failure);
+    /// returns its metadata.
+    pub fn keep(&mut self, id: u64, success: bool) -> Result<EpisodeMeta> {
+        let mut b = self.running.remove(&id).context("dataset: finished an episode that never started")?;
+        b.meta.success = success;
         self.write(&b)
     }
 
@@ -432,6 +443,7 @@ mod tests {
             cameras: vec![],
             bytes: 0,
             source: "harness".into(),
+            success: true,
         }
     }
 

@@ -116,6 +116,7 @@ pub fn run(args: &ImportArgs) -> Result<DatasetInfo> {
                 cameras: protocol.cameras.clone(),
                 bytes: 0,
                 source: format!("libero-hdf5:{name}#{}", r.demo),
+                success: true,
             };
             writer.write(&Buffer { meta, obs: r.observations, labels: actions.clone(), actions })?;
             bar.inc(1);

@@ -233,6 +233,25 @@ pub enum Actor<'a> {
     Policy(&'a mut dyn Policy),
     /// The privileged scripted expert that runs inside each worker (`envs/python/libero_expert.py`).
     Expert(ExpertSettings),
+    /// DAgger (`record --expert-labels`): the policy acts and the expert labels every state the
+    /// policy's actions lead to; at a seeded share of the policy calls the expert acts instead.
+    Labelled(&'a mut dyn Policy, Labeller),
+}
+
+/// The expert that labels a policy's episodes, and the share of policy calls it takes over
+/// (DAgger's beta: 0 is the policy alone, so the data shows where its own errors lead).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Labeller {
+    pub expert: ExpertSettings,
+    pub expert_share: f64,
+}
+
+/// Whether the expert, not the policy, acts at this policy call of a labelled episode: a
+/// function of the episode and the call only, so a rerun makes the same choices.
+pub fn expert_turn(plan: &EpisodePlan, replan_index: u64, share: f64) -> bool {
+    // A stream apart from the policy's noise seed of the same call.
+    let bits = noise_seed(plan, replan_index ^ 0xE4E7_0000_0000_0000) >> 11;
+    (bits as f64) / ((1u64 << 53) as f64) < share
 }
 
 /// The expert's settings for a run; each episode's expert is seeded from its plan.
@@ -457,7 +476,9 @@ impl Orchestrator<'_> {
 
     fn start(&self, pool: &mut WorkerPool, id: usize, plan: EpisodePlan, infra_retries: u32) -> Running {
         let expert = match &self.actor {
-            Actor::Expert(e) => Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize, gain: e.gain }),
+            Actor::Expert(e) | Actor::Labelled(_, Labeller { expert: e, .. }) => {
+                Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize, gain: e.gain })
+            }
             Actor::Policy(_) => None,
         };
         pool.send(id, &ToWorker::Reset(reset_request(self.protocol, &plan, expert)));
@@ -482,11 +503,12 @@ impl Orchestrator<'_> {
     /// One batched policy call for every worker waiting for actions (or, with the expert,
     /// a request to let each one's expert act).
     fn serve_policy(&mut self, pool: &mut WorkerPool, workers: &mut [WorkerState], book: &mut Book) -> Result<()> {
-        let waiting: Vec<usize> = (0..workers.len()).filter(|&i| matches!(workers[i].slot, Slot::NeedsActions(..))).collect();
+        let mut waiting: Vec<usize> = (0..workers.len()).filter(|&i| matches!(workers[i].slot, Slot::NeedsActions(..))).collect();
         let step_timeout = self.faults.step_timeout;
         let observe_each_step = self.recorder.is_some() || self.dataset.is_some();
-        let policy = match &mut self.actor {
-            Actor::Policy(p) => &mut **p,
+        let (policy, labelled) = match &mut self.actor {
+            Actor::Policy(p) => (&mut **p, None),
+            Actor::Labelled(p, l) => (&mut **p, Some(l.expert_share)),
             Actor::Expert(_) => {
                 for i in waiting {
                     let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut workers[i].slot, Slot::Idle) else { unreachable!() };
@@ -505,6 +527,30 @@ impl Orchestrator<'_> {
                 return Ok(());
             }
         };
+        if let Some(share) = labelled.filter(|&s| s > 0.0) {
+            // The expert's turns: it acts for this call, and the call's keypoints still join
+            // the history, as they would have had the policy acted.
+            let protocol = self.protocol;
+            waiting.retain(|&i| {
+                let Slot::NeedsActions(ep, _) = &workers[i].slot else { unreachable!() };
+                if !expert_turn(&ep.plan, ep.replans, share) {
+                    return true;
+                }
+                let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut workers[i].slot, Slot::Idle) else { unreachable!() };
+                let steps = protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
+                pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
+                workers[i].expect("a step request", step_timeout);
+                let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
+                let input = policy_observation(protocol, &obs, prompt, 0, &ep.keypoint_history);
+                push_history(&mut ep.keypoint_history, input.keypoints);
+                ep.replans += 1;
+                workers[i].slot = Slot::Busy(ep);
+                false
+            });
+            if waiting.is_empty() {
+                return Ok(());
+            }
+        }
         let batch: Vec<_> = waiting
             .iter()
             .map(|&i| {
@@ -535,7 +581,8 @@ impl Orchestrator<'_> {
                 bail!("policy {} returned a chunk that is not [horizon >= 1][7]", policy.name());
             }
             let actions = output.actions[..n].iter().map(|a| a.iter().map(|&x| x as f64).collect()).collect();
-            pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Given(actions), observe_each_step }));
+            let actions = if labelled.is_some() { StepActions::Labelled(actions) } else { StepActions::Given(actions) };
+            pool.send(i, &ToWorker::Step(StepRequest { actions, observe_each_step }));
             workers[i].expect("a step request", step_timeout);
             ep.sent = output.actions[..n].to_vec();
             if let Some(r) = self.recorder {
@@ -549,10 +596,7 @@ impl Orchestrator<'_> {
                 });
             }
             ep.replans += 1;
-            ep.keypoint_history.push(batch[k].keypoints.clone());
-            if ep.keypoint_history.len() > MAX_KEYPOINT_HISTORY {
-                ep.keypoint_history.remove(0);
-            }
+            push_history(&mut ep.keypoint_history, batch[k].keypoints.clone());
             workers[i].slot = Slot::Busy(ep);
         }
         Ok(())
@@ -625,9 +669,11 @@ impl Orchestrator<'_> {
 
     fn finish(&mut self, book: &mut Book, rec: EpisodeRecord, rec_id: u64) -> Result<()> {
         // The episode's data is on disk before its record: a resume never skips a missing file.
+        // A labelled episode is worth keeping when it fails: its labels say how to recover.
+        let keep = rec.success || (matches!(self.actor, Actor::Labelled(..)) && rec.failure_kind == Some(FailureKind::Policy));
         if let Some(d) = self.dataset.as_deref_mut() {
-            if rec.success {
-                d.keep(rec_id)?;
+            if keep {
+                d.keep(rec_id, rec.success)?;
             } else {
                 d.discard(rec_id);
             }
@@ -671,6 +717,13 @@ fn report(bar: &ProgressBar, line: String) {
 }
 
 /// A 7-D action from a slice (zeros where it is shorter).
+fn push_history(history: &mut Vec<Vec<[f32; 3]>>, keypoints: Vec<[f32; 3]>) {
+    history.push(keypoints);
+    if history.len() > MAX_KEYPOINT_HISTORY {
+        history.remove(0);
+    }
+}
+
 fn seven(a: &[f32]) -> [f32; 7] {
     let mut out = [0.0; 7];
     for (o, v) in out.iter_mut().zip(a) {
@@ -745,6 +798,23 @@ mod tests {
         assert_eq!(noise_seed(&plan[0], 3), noise_seed(&plan[0].clone(), 3));
         assert_ne!(noise_seed(&plan[0], 3), noise_seed(&plan[0], 4));
         assert_ne!(noise_seed(&plan[0], 0), noise_seed(&plan[1], 0));
+    }
+
+    #[test]
+    fn the_experts_turns_are_seeded_per_call_and_take_their_share() {
+        let p = Protocol::load("openpi").unwrap();
+        let plan = plan_episodes(&p, &resolve_suites("libero-object").unwrap(), Some(&[0]), 0..2, None).unwrap();
+        let turns = |ep: &EpisodePlan, share: f64| (0..2000u64).map(|k| expert_turn(ep, k, share)).collect::<Vec<_>>();
+        assert!(turns(&plan[0], 0.0).iter().all(|t| !t), "share 0: the policy alone");
+        assert!(turns(&plan[0], 1.0).iter().all(|&t| t), "share 1: the expert alone");
+        let half = turns(&plan[0], 0.5);
+        let n = half.iter().filter(|&&t| t).count();
+        assert!((900..1100).contains(&n), "{n} of 2000 calls at share 0.5");
+        assert_eq!(half, turns(&plan[0].clone(), 0.5), "a rerun makes the same choices");
+        assert_ne!(half, turns(&plan[1], 0.5), "another episode makes others");
+        // A larger share keeps every turn of a smaller one (one uniform draw per call).
+        let more = turns(&plan[0], 0.7);
+        assert!(half.iter().zip(&more).all(|(&a, &b)| !a || b));
     }
 
     #[test]

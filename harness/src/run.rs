@@ -177,7 +177,11 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
         }
     };
     let id = match (&policy, &spec.expert) {
-        (Some(p), _) => policy_id(spec, p.name()),
+        (Some(p), _) => match &spec.labeller {
+            // Another labeller (or share) makes another dataset: a folder never mixes them.
+            Some(l) => format!("{}+labels:{}:share={}", policy_id(spec, p.name()), crate::expert::policy_id(&l.expert), l.expert_share),
+            None => policy_id(spec, p.name()),
+        },
         (None, Some(e)) => crate::expert::policy_id(e),
         (None, None) => unreachable!("no policy and no expert"),
     };
@@ -209,7 +213,10 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
     };
     let recorder = if recording.any() { Some(Recorder::spawn(recording, &run_dir.dir)?) } else { None };
     let actor = match (policy.as_mut(), spec.expert) {
-        (Some(p), _) => Actor::Policy(p.as_mut()),
+        (Some(p), _) => match spec.labeller {
+            Some(l) => Actor::Labelled(p.as_mut(), l),
+            None => Actor::Policy(p.as_mut()),
+        },
         (None, Some(e)) => Actor::Expert(e),
         (None, None) => unreachable!("no policy and no expert"),
     };

@@ -786,6 +786,12 @@ mod tests {
         let shipped = geopredict_envs::pyenv::project_root().join("checkpoints/geopredict-small-libero-object");
         assert_eq!(stage2.init.as_deref().map(|p| p.canonicalize().unwrap()), Some(shipped.canonicalize().unwrap()));
         assert_eq!((stage2.steps, stage2.seed, stage2.model_json(300).unwrap()), (1800, 1, small.model_json(300).unwrap()));
+        // The DAgger recipe: small without its crop, then a round from that checkpoint.
+        let smooth = TrainConfig::load(&tasks_train("small-smooth.toml")).unwrap();
+        assert_eq!((smooth.augment.crop_scale, smooth.steps, smooth.model_json(300).unwrap()), (1.0, small.steps, small.model_json(300).unwrap()));
+        let dagger = TrainConfig::load(&tasks_train("small-dagger.toml")).unwrap();
+        assert!(dagger.init.as_ref().unwrap().ends_with("results/checkpoints/small-object0-g03"), "{:?}", dagger.init);
+        assert_eq!((dagger.augment, dagger.steps, dagger.optim.schedule.decay_steps), (smooth.augment, 1500, 1500));
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");
