@@ -792,6 +792,9 @@ mod tests {
         let dagger = TrainConfig::load(&tasks_train("small-dagger.toml")).unwrap();
         assert!(dagger.init.as_ref().unwrap().ends_with("results/checkpoints/small-object0-g03"), "{:?}", dagger.init);
         assert_eq!((dagger.augment, dagger.steps, dagger.optim.schedule.decay_steps), (smooth.augment, 1500, 1500));
+        let h10 = TrainConfig::load(&tasks_train("small-h10.toml")).unwrap();
+        let m: Config = serde_json::from_value(h10.model_json(300).unwrap()).unwrap();
+        assert_eq!((m.action_horizon, h10.data.depth_steps.clone(), h10.augment), (10, vec![0, 10], smooth.augment));
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");
