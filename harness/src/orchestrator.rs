@@ -22,7 +22,7 @@ use crate::dataset::DatasetWriter;
 use crate::protocol::{Protocol, Suite};
 use crate::recording::{Recorder, RecorderMsg};
 use crate::records::{EpisodeRecord, FailureKind, RunDir};
-use crate::transform::policy_observation;
+use crate::transform::{policy_keypoints, policy_observation};
 use crate::workers::{Event, WorkerPool};
 
 /// How a run meets worker faults. None of it changes a result: a retried episode starts from
@@ -540,9 +540,7 @@ impl Orchestrator<'_> {
                 let steps = protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
                 pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
                 workers[i].expect("a step request", step_timeout);
-                let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
-                let input = policy_observation(protocol, &obs, prompt, 0, &ep.keypoint_history);
-                push_history(&mut ep.keypoint_history, input.keypoints);
+                push_history(&mut ep.keypoint_history, policy_keypoints(&obs));
                 ep.replans += 1;
                 workers[i].slot = Slot::Busy(ep);
                 false

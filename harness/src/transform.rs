@@ -30,16 +30,20 @@ pub fn policy_observation(p: &Protocol, obs: &Observation, prompt: &str, noise_s
             cam_to_world: c.cam_to_world.map(|r| r.map(|v| v as f32)),
         })
         .collect();
-    let keypoints = obs.keypoints.iter().map(|k| k.map(|v| v as f32)).collect();
     PolicyObservation {
         images,
         state: state(p.state, obs),
         prompt: prompt.to_string(),
-        keypoints,
+        keypoints: policy_keypoints(obs),
         keypoint_history: keypoint_history.to_vec(),
         cameras,
         noise_seed,
     }
+}
+
+/// The observation's keypoints as the policy reads them (and its history keeps them).
+pub fn policy_keypoints(obs: &Observation) -> Vec<[f32; 3]> {
+    obs.keypoints.iter().map(|k| k.map(|v| v as f32)).collect()
 }
 
 /// Applies the image transform to an upright camera image. Protocols name transforms of the
