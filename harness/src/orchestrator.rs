@@ -530,7 +530,7 @@ impl Orchestrator<'_> {
         if let Some(share) = labelled.filter(|&s| s > 0.0) {
             // The expert's turns: it acts for this call, and the call's keypoints still join
             // the history, as they would have had the policy acted.
-            let protocol = self.protocol;
+            let (protocol, recorder) = (self.protocol, self.recorder);
             waiting.retain(|&i| {
                 let Slot::NeedsActions(ep, _) = &workers[i].slot else { unreachable!() };
                 if !expert_turn(&ep.plan, ep.replans, share) {
@@ -540,6 +540,13 @@ impl Orchestrator<'_> {
                 let steps = protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
                 pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
                 workers[i].expect("a step request", step_timeout);
+                if let Some(r) = recorder {
+                    // As an expert run logs its calls: the inputs, no chunk.
+                    let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
+                    let input = policy_observation(protocol, &obs, prompt, 0, &ep.keypoint_history);
+                    let (id, replan, sim_step) = (ep.rec_id, ep.replans as i64, ep.steps as i64);
+                    r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
+                }
                 push_history(&mut ep.keypoint_history, policy_keypoints(&obs));
                 ep.replans += 1;
                 workers[i].slot = Slot::Busy(ep);
@@ -714,7 +721,7 @@ fn report(bar: &ProgressBar, line: String) {
     }
 }
 
-/// A 7-D action from a slice (zeros where it is shorter).
+/// Appends one policy call's keypoints to an episode's history, keeping the newest.
 fn push_history(history: &mut Vec<Vec<[f32; 3]>>, keypoints: Vec<[f32; 3]>) {
     history.push(keypoints);
     if history.len() > MAX_KEYPOINT_HISTORY {
@@ -722,6 +729,7 @@ fn push_history(history: &mut Vec<Vec<[f32; 3]>>, keypoints: Vec<[f32; 3]>) {
     }
 }
 
+/// A 7-D action from a slice (zeros where it is shorter).
 fn seven(a: &[f32]) -> [f32; 7] {
     let mut out = [0.0; 7];
     for (o, v) in out.iter_mut().zip(a) {
