@@ -511,45 +511,20 @@ impl Orchestrator<'_> {
             Actor::Labelled(p, l) => (&mut **p, Some(l.expert_share)),
             Actor::Expert(_) => {
                 for i in waiting {
-                    let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut workers[i].slot, Slot::Idle) else { unreachable!() };
-                    let steps = self.protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
-                    pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
-                    workers[i].expect("a step request", step_timeout);
-                    if let Some(r) = self.recorder {
-                        let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
-                        let input = policy_observation(self.protocol, &obs, prompt, 0, &[]);
-                        let (id, replan, sim_step) = (ep.rec_id, ep.replans as i64, ep.steps as i64);
-                        r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
-                    }
-                    ep.replans += 1;
-                    workers[i].slot = Slot::Busy(ep);
+                    expert_call(self.protocol, self.recorder, pool, &mut workers[i], i, observe_each_step, step_timeout);
                 }
                 return Ok(());
             }
         };
         if let Some(share) = labelled.filter(|&s| s > 0.0) {
-            // The expert's turns: it acts for this call, and the call's keypoints still join
-            // the history, as they would have had the policy acted.
+            // The expert's turns: it acts for this call.
             let (protocol, recorder) = (self.protocol, self.recorder);
             waiting.retain(|&i| {
                 let Slot::NeedsActions(ep, _) = &workers[i].slot else { unreachable!() };
                 if !expert_turn(&ep.plan, ep.replans, share) {
                     return true;
                 }
-                let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut workers[i].slot, Slot::Idle) else { unreachable!() };
-                let steps = protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
-                pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
-                workers[i].expect("a step request", step_timeout);
-                if let Some(r) = recorder {
-                    // As an expert run logs its calls: the inputs, no chunk.
-                    let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
-                    let input = policy_observation(protocol, &obs, prompt, 0, &ep.keypoint_history);
-                    let (id, replan, sim_step) = (ep.rec_id, ep.replans as i64, ep.steps as i64);
-                    r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
-                }
-                push_history(&mut ep.keypoint_history, policy_keypoints(&obs));
-                ep.replans += 1;
-                workers[i].slot = Slot::Busy(ep);
+                expert_call(protocol, recorder, pool, &mut workers[i], i, observe_each_step, step_timeout);
                 false
             });
             if waiting.is_empty() {
@@ -719,6 +694,25 @@ fn report(bar: &ProgressBar, line: String) {
     } else {
         bar.println(line);
     }
+}
+
+/// Lets worker `i`'s expert act for one call of its waiting episode: the step request, the
+/// call logged to the recording (its inputs, no chunk), and the call's keypoints in the
+/// history, as they would be had the policy acted (a labelled run's policy reads them).
+fn expert_call(protocol: &Protocol, recorder: Option<&Recorder>, pool: &mut WorkerPool, w: &mut WorkerState, i: usize, observe_each_step: bool, step_timeout: Duration) {
+    let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut w.slot, Slot::Idle) else { unreachable!("expert call for a worker that waits for nothing") };
+    let steps = protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
+    pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
+    w.expect("a step request", step_timeout);
+    if let Some(r) = recorder {
+        let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
+        let input = policy_observation(protocol, &obs, prompt, 0, &ep.keypoint_history);
+        let (id, replan, sim_step) = (ep.rec_id, ep.replans as i64, ep.steps as i64);
+        r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
+    }
+    push_history(&mut ep.keypoint_history, policy_keypoints(&obs));
+    ep.replans += 1;
+    w.slot = Slot::Busy(ep);
 }
 
 /// Appends one policy call's keypoints to an episode's history, keeping the newest.
