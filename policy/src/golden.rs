@@ -6,6 +6,9 @@
 //! The model also runs in f64 from the same weights and inputs: `|f32 - f64|` is our port's own
 //! rounding, and the f64 model's error against the reference (`--dtype f64`) is mostly the
 //! reference's (JAX in float32), so a large error can be placed on one side.
+//!
+//! [`self_check`] runs the same computations on cases of our own (any dims, random weights and
+//! inputs) against the model in f64: our rounding at dims no reference set covers.
 
 use crate::checkpoint::Weights;
 use crate::config::Config;
@@ -175,34 +178,65 @@ fn outputs(dir: &Path, dtype: DType) -> anyhow::Result<Vec<Output>> {
     let bytes = std::fs::read(dir.join("pi0_tiny_io.safetensors")).context("reading pi0_tiny_io.safetensors")?;
     let io = Io { st: SafeTensors::deserialize(&bytes)?, dev: &dev, dtype };
 
-    let inputs = Pi0Inputs {
-        images: cfg.image_keys.iter().map(|k| io.input(&format!("image.{k}"))).collect::<anyhow::Result<_>>()?,
-        image_masks: cfg.image_keys.iter().map(|k| io.bools(&format!("image_mask.{k}"))).collect::<anyhow::Result<_>>()?,
-        tokens: io.tokens("tokenized_prompt")?,
-        token_mask: io.rows("tokenized_prompt_mask")?,
-        state: io.input("state")?,
-        keypoint_history: None,
+    let case = Case {
+        inputs: Pi0Inputs {
+            images: cfg.image_keys.iter().map(|k| io.input(&format!("image.{k}"))).collect::<anyhow::Result<_>>()?,
+            image_masks: cfg.image_keys.iter().map(|k| io.bools(&format!("image_mask.{k}"))).collect::<anyhow::Result<_>>()?,
+            tokens: io.tokens("tokenized_prompt")?,
+            token_mask: io.rows("tokenized_prompt_mask")?,
+            state: io.input("state")?,
+            keypoint_history: None,
+        },
+        noise: io.input("noise")?,
+        actions: io.input("actions")?,
+        time: io.f32("time")?.to_vec1()?,
     };
-    let noise = io.input("noise")?;
+    let computed = computations(&model, &case)?;
+    anyhow::ensure!(io.rows("prefix_pad_mask")? == computed.prefix_valid, "prefix pad mask differs from golden `prefix_pad_mask`");
+    anyhow::ensure!(io.bools("prefix_ar_mask")? == computed.prefix_ar, "prefix ar mask differs from golden");
+    anyhow::ensure!(io.bools("suffix_ar_mask")? == model.suffix_ar(), "suffix ar mask differs from golden");
+    let mut out = Vec::new();
+    for (name, ours, valid) in computed.outputs {
+        // The compact-prefix fast path must sample the golden set's actions.
+        let reference = io.f32(if name == "sampled_actions.compact_prefix" { "sampled_actions" } else { &name })?;
+        let reference = if name.starts_with("kv_cache_") { reference.permute((1, 2, 0, 3, 4))? } else { reference };
+        out.push(Output { name, ours, reference, valid });
+    }
+    Ok(out)
+}
+
+/// The inputs of one golden-style case, in the model's dtype.
+pub struct Case {
+    pub inputs: Pi0Inputs,
+    /// `[B, horizon, action_dim]`: the sampler's starting noise and the loss's noise.
+    pub noise: Tensor,
+    /// `[B, horizon, action_dim]`: the loss's target actions.
+    pub actions: Tensor,
+    /// `[B]`: the loss's flow times.
+    pub time: Vec<f32>,
+}
+
+/// What a golden set compares, in report order: (name, tensor, rows compared), and the masks.
+struct Computed {
+    outputs: Vec<(String, Tensor, Option<Vec<Vec<bool>>>)>,
+    prefix_valid: Vec<Vec<bool>>,
+    prefix_ar: Vec<bool>,
+}
+
+/// Runs every stage a golden set checks: image tokens, prefix, prefix pass and KV cache,
+/// suffix, velocity, the sampler (joint and compact prefix) and the loss.
+fn computations(model: &Pi0, case: &Case) -> anyhow::Result<Computed> {
+    let (inputs, noise) = (&case.inputs, &case.noise);
     let b = noise.dim(0)?;
     let mut out = Vec::new();
-    let mut push = |name: &str, ours: &Tensor, reference: Tensor, valid: Option<&[Vec<bool>]>| {
-        out.push(Output { name: name.to_string(), ours: ours.clone(), reference, valid: valid.map(|v| v.to_vec()) })
-    };
-
-    let prefix = model.embed_prefix(&inputs)?;
-    for (k, tok) in cfg.image_keys.iter().zip(&prefix.img_tokens) {
-        let name = format!("img_tokens.{k}");
-        push(&name, tok, io.f32(&name)?, None);
+    let prefix = model.embed_prefix(inputs)?;
+    for (k, tok) in model.cfg.image_keys.iter().zip(&prefix.img_tokens) {
+        out.push((format!("img_tokens.{k}"), tok.clone(), None));
     }
-    push("prefix_embs", &prefix.embs, io.f32("prefix_embs")?, None);
-    let golden_valid = io.rows("prefix_pad_mask")?;
-    anyhow::ensure!(golden_valid == prefix.valid, "prefix pad mask differs from golden `prefix_pad_mask`");
-    anyhow::ensure!(io.bools("prefix_ar_mask")? == prefix.ar, "prefix ar mask differs from golden");
-    anyhow::ensure!(io.bools("suffix_ar_mask")? == model.suffix_ar(), "suffix ar mask differs from golden");
-
+    out.push(("prefix_embs".into(), prefix.embs.clone(), None));
+    let valid = Some(prefix.valid.clone());
     let st = model.prepare_from_prefix(&prefix, &inputs.state)?;
-    push("prefix_out", &st.prefix_out, io.f32("prefix_out")?, Some(&prefix.valid));
+    out.push(("prefix_out".into(), st.prefix_out.clone(), valid.clone()));
     // Our cache holds the state token's K/V after the prefix's; openpi's holds the prefix only.
     // Pad tokens' K/V are not compared: a pad query attends nothing, so its row averages over
     // every key of its pass (which here includes the state token), and no valid token reads it.
@@ -211,25 +245,83 @@ fn outputs(dir: &Path, dtype: DType) -> anyhow::Result<Vec<Output>> {
         // [layers, B, L, kv, d] -> [B, L, layers, kv, d]
         Ok(Tensor::stack(&kv.iter().map(|t| t.narrow(1, 0, lp)).collect::<candle_core::Result<Vec<_>>>()?, 0)?.permute((1, 2, 0, 3, 4))?)
     };
-    let golden_kv = |name: &str| -> anyhow::Result<Tensor> { Ok(io.f32(name)?.permute((1, 2, 0, 3, 4))?) };
-    push("kv_cache_k", &by_token(&st.cache.k)?, golden_kv("kv_cache_k")?, Some(&prefix.valid));
-    push("kv_cache_v", &by_token(&st.cache.v)?, golden_kv("kv_cache_v")?, Some(&prefix.valid));
-    let suffix = model.embed_suffix(&inputs.state, &noise, &vec![1.0; b])?;
-    push("suffix_embs_t1", &suffix, io.f32("suffix_embs_t1")?, None);
-    push("v_t_at_t1", &model.velocity(&st, &noise, 1.0)?, io.f32("v_t_at_t1")?, None);
-    push("sampled_actions", &model.denoise(&st, &noise)?, io.f32("sampled_actions")?, None);
+    out.push(("kv_cache_k".into(), by_token(&st.cache.k)?, valid.clone()));
+    out.push(("kv_cache_v".into(), by_token(&st.cache.v)?, valid));
+    out.push(("suffix_embs_t1".into(), model.embed_suffix(&inputs.state, noise, &vec![1.0; b])?, None));
+    out.push(("v_t_at_t1".into(), model.velocity(&st, noise, 1.0)?, None));
+    out.push(("sampled_actions".into(), model.denoise(&st, noise)?, None));
+    // The inference fast path (masked cameras skipped, invalid prefix tokens dropped).
+    let fast = model.prepare_compact(inputs)?;
+    out.push(("sampled_actions.compact_prefix".into(), model.denoise(&fast, noise)?, None));
+    let loss = model.compute_loss(inputs, noise, &case.actions, &case.time)?;
+    out.push(("loss_v_t".into(), loss.v_t, None));
+    out.push(("loss_elementwise".into(), loss.elementwise, None));
+    out.push(("loss".into(), loss.loss, None));
+    Ok(Computed { outputs: out, prefix_valid: prefix.valid, prefix_ar: prefix.ar })
+}
 
-    // The inference fast path (masked cameras skipped, invalid prefix tokens dropped) must
-    // sample the same actions.
-    let fast = model.prepare_compact(&inputs)?;
-    push("sampled_actions.compact_prefix", &model.denoise(&fast, &noise)?, io.f32("sampled_actions")?, None);
-
-    let time: Vec<f32> = io.f32("time")?.to_vec1()?;
-    let loss = model.compute_loss(&inputs, &noise, &io.input("actions")?, &time)?;
-    push("loss_v_t", &loss.v_t, io.f32("loss_v_t")?, None);
-    push("loss_elementwise", &loss.elementwise, io.f32("loss_elementwise")?, None);
-    push("loss", &loss.loss, io.f32("loss")?, None);
-    Ok(out)
+/// A golden-style case of our own, for dims no JAX reference set covers: pi0 with `cfg`'s
+/// dims and weights drawn as the trainer draws them from `seed`, on seeded inputs of batch 2
+/// whose second sample has its last camera masked and a shorter prompt. The reference is the
+/// same model in f64, so each line's error is our float32 rounding at these dims (the golden
+/// set's f32-vs-f64 column).
+pub fn self_check(cfg: &Config, seed: u64) -> anyhow::Result<GoldenReport> {
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Normal};
+    anyhow::ensure!(cfg.geopredict.is_none(), "the self-check covers pi0's computations: give a config without a geopredict section");
+    let dev = Device::Cpu;
+    let trainable = crate::train::Trainable::new(cfg, Weights::default(), seed, &dev)?;
+    let tensors: std::collections::HashMap<String, Tensor> = trainable.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x5eed);
+    let b = 2;
+    let normal = Normal::new(0.0f32, 1.0).expect("unit normal");
+    let mut randn = |shape: &[usize]| -> anyhow::Result<Tensor> {
+        let n = shape.iter().product();
+        Ok(Tensor::from_vec((0..n).map(|_| normal.sample(&mut rng)).collect::<Vec<f32>>(), shape, &dev)?)
+    };
+    let s = cfg.vision.image_size;
+    let images = cfg.image_keys.iter().map(|_| Ok(randn(&[b, s, s, 3])?.tanh()?)).collect::<anyhow::Result<Vec<_>>>()?;
+    let cams = cfg.image_keys.len();
+    let image_masks: Vec<Vec<bool>> = (0..cams).map(|c| vec![true, c + 1 < cams || cams == 1]).collect();
+    let lens = [cfg.max_token_len, (cfg.max_token_len / 3).max(1)];
+    let (noise, actions) = (randn(&[b, cfg.action_horizon, cfg.action_dim])?, randn(&[b, cfg.action_horizon, cfg.action_dim])?);
+    let state = randn(&[b, cfg.action_dim])?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0x70c5);
+    let vocab = cfg.paligemma_lm.vocab_size as u32;
+    let mut ids = vec![0u32; b * cfg.max_token_len];
+    for (i, &len) in lens.iter().enumerate() {
+        for id in &mut ids[i * cfg.max_token_len..i * cfg.max_token_len + len] {
+            *id = rng.random_range(1..vocab);
+        }
+    }
+    let token_mask: Vec<Vec<bool>> = (0..b).map(|i| (0..cfg.max_token_len).map(|j| j < lens[i]).collect()).collect();
+    let tokens = Tensor::from_vec(ids, (b, cfg.max_token_len), &dev)?;
+    let time = vec![0.3f32, 0.9];
+    let case_as = |dtype: DType| -> anyhow::Result<(Pi0, Case)> {
+        let model = Pi0::new(cfg, Weights::from_raw(tensors.clone())?.into_var_builder_as(&dev, dtype))?;
+        let case = Case {
+            inputs: Pi0Inputs {
+                images: images.iter().map(|t| t.to_dtype(dtype)).collect::<candle_core::Result<_>>()?,
+                image_masks: image_masks.clone(),
+                tokens: tokens.clone(),
+                token_mask: token_mask.clone(),
+                state: state.to_dtype(dtype)?,
+                keypoint_history: None,
+            },
+            noise: noise.to_dtype(dtype)?,
+            actions: actions.to_dtype(dtype)?,
+            time: time.clone(),
+        };
+        Ok((model, case))
+    };
+    let ((m32, c32), (m64, c64)) = (case_as(DType::F32)?, case_as(DType::F64)?);
+    let (ours, exact) = (computations(&m32, &c32)?, computations(&m64, &c64)?);
+    let mut lines = Vec::new();
+    for ((name, o, valid), (_, x, _)) in ours.outputs.iter().zip(&exact.outputs) {
+        let (err, scale) = max_abs(o, x, valid.as_deref())?;
+        lines.push(GoldenLine { name: name.clone(), max_abs_err: err, ref_max_abs: scale, f32_vs_f64: None });
+    }
+    Ok(GoldenReport { lines })
 }
 
 #[cfg(test)]

@@ -56,3 +56,38 @@ fn the_f64_model_is_as_close_to_jax_as_rounding_allows() {
         assert!(b.rel_err() < 2e-6, "{name}: f64 relative error {}", b.rel_err());
     }
 }
+
+/// Golden-style cases of our own at dims no JAX set here covers: the second JAX set's SigLIP
+/// variant (width 32, depth 1, 2 heads of 16, patch 14), grouped-query attention with head
+/// dim 32, and GeoPredict-small's pi0 dims (48 px, patch 8, 2 layers of 128, 8-D actions);
+/// each with a masked camera and a padded prompt. The reference is the same model in f64, so
+/// this bounds our float32 rounding at each: within the golden tolerance and as small,
+/// relative to each output's scale, as on the golden set.
+#[test]
+fn own_cases_at_other_dims_round_as_little_as_the_golden_set() {
+    use geopredict_policy::config::Config;
+    let golden = Config::from_file(&golden_dir().join("config.json")).unwrap();
+    let mut siglip = golden.clone();
+    (siglip.vision.width, siglip.vision.depth, siglip.vision.num_heads, siglip.vision.mlp_dim) = (32, 1, 2, 128);
+    let mut gqa = golden.clone();
+    (gqa.vision.width, gqa.vision.depth, gqa.vision.num_heads, gqa.vision.mlp_dim, gqa.vision.patch_size, gqa.vision.image_size) = (64, 2, 4, 128, 16, 64);
+    for g in [&mut gqa.paligemma_lm, &mut gqa.action_expert] {
+        (g.width, g.depth, g.mlp_dim, g.num_heads, g.num_kv_heads, g.head_dim) = (128, 2, 256, 4, 2, 32);
+    }
+    let mut small = gqa.clone();
+    (small.vision.width, small.vision.num_heads, small.vision.mlp_dim, small.vision.patch_size, small.vision.image_size) = (128, 4, 256, 8, 48);
+    for g in [&mut small.paligemma_lm, &mut small.action_expert] {
+        g.num_kv_heads = 1;
+    }
+    (small.action_dim, small.max_token_len, small.image_keys) = (8, 24, vec!["base_0_rgb".into(), "left_wrist_0_rgb".into()]);
+    for (name, cfg) in [("siglip-32x1-p14", siglip), ("gqa-hd32", gqa), ("small", small)] {
+        let report = geopredict_policy::golden::self_check(&cfg, 3).unwrap();
+        println!("{name}:\n{report}");
+        assert_eq!(report.lines.len(), if cfg.image_keys.len() == 3 { 14 } else { 13 }, "{name}");
+        for l in &report.lines {
+            assert!(l.max_abs_err <= 1e-4, "{name} {}: max_abs_err {}", l.name, l.max_abs_err);
+            assert!(l.max_abs_err > 0.0 || l.name.starts_with("suffix_embs"), "{name} {}: f32 and f64 agree exactly: did both run in f32?", l.name);
+            assert!(l.rel_err() < 2e-6, "{name} {}: relative error {}", l.name, l.rel_err());
+        }
+    }
+}
