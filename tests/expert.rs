@@ -35,6 +35,23 @@ fn expert_solves_a_libero_object_and_a_libero_spatial_task_closed_loop() {
 }
 
 #[test]
+fn cone_expert_solves_the_task_on_its_own_path() {
+    // --expert-cone replaces approach-then-descend by one funnel onto the grasp point: another
+    // trajectory (other step counts), the same successes, and its own policy id on records.
+    let tmp = tempfile::tempdir().unwrap();
+    let phased_flags = ["--trials", "2", "--no-render", "--rerun", "off", "--expert-gain", "0.3"];
+    let phased = expert_run(&tmp.path().join("phased"), "libero-object", &phased_flags);
+    let cone = expert_run(&tmp.path().join("cone"), "libero-object", &[&phased_flags[..], &["--expert-cone"]].concat());
+    assert_eq!(cone.len(), 2);
+    for r in &cone {
+        assert_eq!(r["success"], true, "{r}");
+        assert!(r["policy"].as_str().unwrap().ends_with(":gain=0.3:cone"), "{r}");
+    }
+    let steps = |recs: &[Value]| recs.iter().map(|r| r["steps"].as_u64().unwrap()).collect::<Vec<_>>();
+    assert_ne!(steps(&phased), steps(&cone), "the cone takes its own path");
+}
+
+#[test]
 fn rendering_does_not_change_what_the_expert_does() {
     // The render-free runs measure the expert; with the protocol's cameras on, the same
     // episode takes the same steps to the same end.

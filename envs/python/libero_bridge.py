@@ -174,11 +174,11 @@ class LiberoTaskEnv:
         self.obs = self.env.set_init_state(self.init_states[init_state_index])
         self.expert = None
 
-    def start_expert(self, seed, noise_std, randomize, gain=1.0):
+    def start_expert(self, seed, noise_std, randomize, gain=1.0, cone=False):
         """Builds this episode's expert from the current (settled) state."""
         import libero_expert
 
-        self.expert = libero_expert.Expert(self.env, seed=seed, noise_std=noise_std, randomize=randomize, gain=gain)
+        self.expert = libero_expert.Expert(self.env, seed=seed, noise_std=noise_std, randomize=randomize, gain=gain, cone=cone)
 
     def expert_step(self):
         """One step chosen by the expert: (done, label, executed, phase)."""

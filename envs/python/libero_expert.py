@@ -33,6 +33,10 @@ MAX_GRASP_WIDTH = 0.075
 GRIPPER_PARTS = [(0.050, (-0.014, 0.014), -0.012), (0.105, (-0.030, 0.040), 0.033)]
 # Clearance kept above anything under the gripper.
 CLEARANCE = 0.006
+# The cone descent (`cone=True`): the approach target's height above the grasp point is
+# CONE_SLOPE x (horizontal error - CONE_TOL) plus CONE_ROT_SLOPE x (rotation error - 0.05 rad),
+# capped at the approach height, so the arm descends only as fast as it centres.
+CONE_SLOPE, CONE_TOL, CONE_ROT_SLOPE = 4.0, 0.004, 0.3
 
 
 class PlanError(ValueError):
@@ -164,9 +168,14 @@ class Expert:
     full-scale errors by it: the saturated command becomes proportional within
     POS_FULL_SCALE / gain of a waypoint, so the arm slows down instead of overshooting (OSC
     reaches a commanded offset over several steps) and each label follows from the pose.
+    `cone` merges approach and descend: the target sits above the grasp point by an amount
+    that grows with the horizontal and rotation errors (CONE_*), and the fingers close once
+    the grip site is within 6 mm of the grasp point. Every label of that phase is then a
+    continuous function of the pose: off-centre means higher, not "keep descending", which
+    is also what a policy's off-path states need as labels (DAgger).
     """
 
-    def __init__(self, control_env, seed=0, noise_std=0.0, randomize=False, gain=1.0):
+    def __init__(self, control_env, seed=0, noise_std=0.0, randomize=False, gain=1.0, cone=False):
         self.env = control_env.env  # the robosuite task env behind LIBERO's wrapper
         self.sim = self.env.sim
         self.goals = parse_goals(self.env)
@@ -175,6 +184,7 @@ class Expert:
         self.randomize = bool(randomize)
         self.pos_full_scale = POS_FULL_SCALE / float(gain)
         self.rot_full_scale = ROT_FULL_SCALE / float(gain)
+        self.cone = bool(cone)
         m = self.sim.model
         self.grip_site = m.site_name2id("gripper0_grip_site")
         self.finger_joints = [m.joint_name2id(n) for n in ("gripper0_finger_joint1", "gripper0_finger_joint2")]
@@ -346,6 +356,8 @@ class Expert:
         self.phase_steps += 1
         eef = self._eef_pos()
         p = self.phase
+        if p == "approach" and self.cone:
+            return self._cone_approach(eef)
         if p == "approach":
             target = self.grasp + np.array([0, 0, self.approach_h])
             # Rise before crossing when low (never sweep through objects).
@@ -428,6 +440,20 @@ class Expert:
             return a
         # done: hold still with the gripper open and let the env's check decide.
         a, _ = self._command(self.release_at + np.array([0, 0, 0.10]), OPEN)
+        return a
+
+    def _cone_approach(self, eef):
+        dxy = float(np.linalg.norm(eef[:2] - self.grasp[:2]))
+        rot = float(np.linalg.norm(rotation_error(self._eef_rot(), self.target_rot)))
+        above = CONE_SLOPE * max(0.0, dxy - CONE_TOL) + CONE_ROT_SLOPE * max(0.0, rot - 0.05)
+        target = self.grasp + np.array([0, 0, min(self.approach_h, above)])
+        # Rise before crossing when low (never sweep through objects).
+        if eef[2] < target[2] - 0.03 and dxy > 0.03:
+            target = np.array([eef[0], eef[1], target[2]])
+        a, err = self._command(target, OPEN)
+        at_grasp = np.linalg.norm(eef - self.grasp) < 0.006 and self.rot_err < 0.08
+        if at_grasp or self.phase_steps > 120:
+            self._set_phase("close")
         return a
 
     def _holding(self, eef):

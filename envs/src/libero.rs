@@ -101,7 +101,7 @@ impl<'py> LiberoEnv<'py> {
             bail!("the scripted expert has no plan for {} task {}: {reason}", self.spec.benchmark, self.spec.task_index);
         }
         self.env
-            .call_method1("start_expert", (spec.seed, spec.noise_std, spec.randomize, spec.gain))
+            .call_method1("start_expert", (spec.seed, spec.noise_std, spec.randomize, spec.gain, spec.cone))
             .map_err(|e| py_error(py, e))?;
         Ok(())
     }

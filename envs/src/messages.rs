@@ -66,6 +66,9 @@ pub struct ExpertSpec {
     pub randomize: bool,
     /// Multiplies the arm command gains (1: full command at 1.2 cm / 0.25 rad of error).
     pub gain: f64,
+    /// Approach and descend as one cone-shaped funnel onto the grasp point (labels a
+    /// continuous function of the pose) instead of two phases.
+    pub cone: bool,
 }
 
 /// Who chooses the actions of a step request.

@@ -205,6 +205,10 @@ pub struct RunArgs {
     /// it, so its labels are a smooth function of the pose (0.3: full command at 4 cm).
     #[arg(long, default_value_t = 1.0)]
     pub expert_gain: f64,
+    /// `--policy expert`: approach and descend as one funnel onto the grasp point, higher the
+    /// farther off-centre, closing within 6 mm of it (docs/expert.md), instead of two phases.
+    #[arg(long)]
+    pub expert_cone: bool,
     /// Build the envs without cameras: nothing is rendered (physics only, ~5x faster). For
     /// policies that read no images (`expert`, `zero`); changes the protocol hash.
     #[arg(long)]
@@ -330,9 +334,9 @@ impl RecordArgs {
             if !(0.0..=1.0).contains(&self.expert_share) {
                 bail!("--expert-share must be between 0 and 1 (the share of policy calls the expert takes)");
             }
-            let expert = ExpertSettings { noise_std: args.expert_noise, randomize: args.expert_randomize, gain: args.expert_gain };
+            let expert = ExpertSettings { noise_std: args.expert_noise, randomize: args.expert_randomize, gain: args.expert_gain, cone: args.expert_cone };
             // The expert flags configure the labeller here; the policy check below is for the actor.
-            (args.expert_noise, args.expert_randomize, args.expert_gain) = (0.0, false, 1.0);
+            (args.expert_noise, args.expert_randomize, args.expert_gain, args.expert_cone) = (0.0, false, 1.0, false);
             check_expert_settings(&expert)?;
             Some(Labeller { expert, expert_share: self.expert_share })
         } else {
@@ -495,9 +499,10 @@ impl RunArgs {
         if self.no_normalize && self.checkpoint.is_none() {
             bail!("--no-normalize is for --policy pi0|geopredict checkpoints without norm_stats.json");
         }
-        let expert = (policy == "expert").then_some(ExpertSettings { noise_std: self.expert_noise, randomize: self.expert_randomize, gain: self.expert_gain });
-        if expert.is_none() && (self.expert_noise != 0.0 || self.expert_randomize || self.expert_gain != 1.0) {
-            bail!("--expert-noise, --expert-randomize and --expert-gain need --policy expert (or record --expert-labels)");
+        let expert =
+            (policy == "expert").then_some(ExpertSettings { noise_std: self.expert_noise, randomize: self.expert_randomize, gain: self.expert_gain, cone: self.expert_cone });
+        if expert.is_none() && (self.expert_noise != 0.0 || self.expert_randomize || self.expert_gain != 1.0 || self.expert_cone) {
+            bail!("--expert-noise, --expert-randomize, --expert-gain and --expert-cone need --policy expert (or record --expert-labels)");
         }
         if let Some(e) = &expert {
             check_expert_settings(e)?;
@@ -677,16 +682,19 @@ mod tests {
     #[test]
     fn expert_flags_are_checked_and_no_render_drops_the_cameras() {
         let spec = args(&["--suite", "libero-object", "--policy", "expert", "--no-render", "--expert-noise", "0.1"]).unwrap();
-        assert_eq!(spec.expert, Some(ExpertSettings { noise_std: 0.1, randomize: false, gain: 1.0 }));
+        assert_eq!(spec.expert, Some(ExpertSettings { noise_std: 0.1, randomize: false, gain: 1.0, cone: false }));
         assert!(spec.protocol.cameras.is_empty());
         assert_ne!(spec.protocol.hash(), args(&["--suite", "libero-object", "--policy", "expert"]).unwrap().protocol.hash());
         let err = |a: &[&str]| args(a).unwrap_err().to_string();
         assert!(err(&["--suite", "libero-object", "--expert-noise", "0.1"]).contains("need --policy expert"));
         assert!(err(&["--suite", "libero-object", "--expert-gain", "0.3"]).contains("need --policy expert"));
+        assert!(err(&["--suite", "libero-object", "--expert-cone"]).contains("need --policy expert"));
+        let cone = args(&["--suite", "libero-object", "--policy", "expert", "--expert-cone"]).unwrap();
+        assert_eq!(cone.expert.map(|e| e.cone), Some(true));
         assert!(err(&["--suite", "libero-object", "--policy", "expert", "--expert-gain", "0"]).contains("--expert-gain must be in (0, 1]"));
         assert!(err(&["--suite", "libero-object", "--policy", "expert", "--expert-gain", "1.5"]).contains("--expert-gain must be in (0, 1]"));
         let soft = args(&["--suite", "libero-object", "--policy", "expert", "--expert-gain", "0.3"]).unwrap();
-        assert_eq!(soft.expert, Some(ExpertSettings { noise_std: 0.0, randomize: false, gain: 0.3 }));
+        assert_eq!(soft.expert, Some(ExpertSettings { noise_std: 0.0, randomize: false, gain: 0.3, cone: false }));
         assert!(err(&["--suite", "libero-object", "--policy", "pi0", "--checkpoint", "x", "--no-render"]).contains("--no-render"));
         assert!(err(&["--suite", "libero-object", "--policy", "expert", "--no-render", "--video", "all"]).contains("--video"));
         assert!(err(&["--suite", "libero-long", "--policy", "expert", "--tasks", "2"]).contains("no plan for libero-long task(s) 2"));
@@ -709,9 +717,9 @@ mod tests {
         assert!(record(&["--out", "d", "--no-render"]).unwrap_err().to_string().contains("--no-render"));
 
         // DAgger: the policy acts, the expert (with the --expert-* settings) labels.
-        let dagger = record(&["--out", "d", "--policy", "geopredict", "--checkpoint", "c", "--expert-labels", "--expert-share", "0.25", "--expert-gain", "0.3"]).unwrap();
+        let dagger = record(&["--out", "d", "--policy", "geopredict", "--checkpoint", "c", "--expert-labels", "--expert-share", "0.25", "--expert-gain", "0.3", "--expert-cone"]).unwrap();
         assert_eq!(dagger.expert, None);
-        let expert = ExpertSettings { noise_std: 0.0, randomize: false, gain: 0.3 };
+        let expert = ExpertSettings { noise_std: 0.0, randomize: false, gain: 0.3, cone: true };
         assert_eq!(dagger.labeller, Some(Labeller { expert, expert_share: 0.25 }));
         assert_eq!(spec.labeller, None);
         let err = |a: &[&str]| record(a).unwrap_err().to_string();

@@ -58,6 +58,9 @@ pub fn policy_id(settings: &ExpertSettings) -> String {
     if settings.gain != 1.0 {
         id.push_str(&format!(":gain={}", settings.gain));
     }
+    if settings.cone {
+        id.push_str(":cone");
+    }
     id
 }
 
@@ -75,10 +78,12 @@ mod tests {
 
     #[test]
     fn settings_change_the_policy_id() {
-        let clean = policy_id(&ExpertSettings { noise_std: 0.0, randomize: false, gain: 1.0 });
-        let noisy = policy_id(&ExpertSettings { noise_std: 0.1, randomize: true, gain: 1.0 });
-        let soft = policy_id(&ExpertSettings { noise_std: 0.05, randomize: true, gain: 0.3 });
+        let clean = policy_id(&ExpertSettings { noise_std: 0.0, randomize: false, gain: 1.0, cone: false });
+        let noisy = policy_id(&ExpertSettings { noise_std: 0.1, randomize: true, gain: 1.0, cone: false });
+        let soft = policy_id(&ExpertSettings { noise_std: 0.05, randomize: true, gain: 0.3, cone: false });
+        let cone = policy_id(&ExpertSettings { noise_std: 0.05, randomize: false, gain: 0.3, cone: true });
         assert!(soft.ends_with(":noise=0.05:randomize:gain=0.3"), "{soft}");
+        assert!(cone.ends_with(":noise=0.05:gain=0.3:cone"), "{cone}");
         assert!(clean.starts_with("expert:") && !clean.contains("noise"));
         assert!(noisy.ends_with(":noise=0.1:randomize"), "{noisy}");
     }

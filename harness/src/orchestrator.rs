@@ -261,6 +261,8 @@ pub struct ExpertSettings {
     pub randomize: bool,
     /// Scales the expert's command gains (1: the default saturating expert).
     pub gain: f64,
+    /// The cone descent onto the grasp point (`libero_expert.py`'s `cone`).
+    pub cone: bool,
 }
 
 pub struct Orchestrator<'a> {
@@ -477,7 +479,7 @@ impl Orchestrator<'_> {
     fn start(&self, pool: &mut WorkerPool, id: usize, plan: EpisodePlan, infra_retries: u32) -> Running {
         let expert = match &self.actor {
             Actor::Expert(e) | Actor::Labelled(_, Labeller { expert: e, .. }) => {
-                Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize, gain: e.gain })
+                Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize, gain: e.gain, cone: e.cone })
             }
             Actor::Policy(_) => None,
         };
