@@ -32,6 +32,22 @@ fn bad_suite_protocol_task_and_trials_are_refused_with_what_to_do() {
 }
 
 #[test]
+fn robocasa_is_refused_before_anything_starts_without_its_install() {
+    // This machine has neither RoboCasa nor its kitchen assets (they cannot be downloaded here).
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("never");
+    let o = out.to_str().unwrap();
+    let err = one_error_line(&["--suite", "robocasa", "--out", o]);
+    assert!(err.contains("RoboCasa is not installed") || err.contains("has no kitchen assets"), "{err}");
+    assert!(err.contains("README.md") || err.contains("download_kitchen_assets"), "says what to do: {err}");
+    let err = one_error_line(&["--suite", "robocasa", "--tasks", "PnP CTC9", "--out", o]);
+    assert!(err.contains("unknown RoboCasa task \"PnP CTC9\""), "task names are checked first: {err}");
+    let err = one_error_line(&["--suite", "kitchen", "--out", o]);
+    assert!(err.contains("robocasa"), "the valid suites include robocasa: {err}");
+    assert!(!out.exists(), "nothing was written for refused runs");
+}
+
+#[test]
 fn corrupt_results_are_refused_and_left_untouched() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("run");

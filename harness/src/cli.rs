@@ -161,10 +161,12 @@ pub struct ServeArgs {
 
 #[derive(Debug, Clone, Args)]
 pub struct RunArgs {
-    /// Suite: libero-spatial, libero-object, libero-goal, libero-long, or libero (all four).
+    /// Suite: libero-spatial, libero-object, libero-goal, libero-long, libero (all four), or
+    /// robocasa (the 24 atomic kitchen tasks; needs RoboCasa and its assets installed).
     #[arg(long)]
     pub suite: Option<String>,
-    /// Task indices: `all`, a list `0,3,7`, a range `0-4`, or a mix `0-2,7`.
+    /// Task indices: `all`, a list `0,3,7`, a range `0-4`, or a mix `0-2,7`; for robocasa also
+    /// task names and the paper's abbreviations (`PnPCounterToCab`, `"PnP CTC1"`, `TFM`).
     #[arg(long, default_value = "all")]
     pub tasks: String,
     /// Trials per task = init states 0..N-1 in order (default: the protocol's, 50 for openpi).
@@ -428,7 +430,10 @@ pub const POLICIES: [&str; 5] = ["zero", "zero-predicting", "expert", "pi0", "ge
 
 impl RunArgs {
     pub fn lower(&self) -> Result<RunSpec> {
-        let suite_arg = self.suite.clone().context("--suite is required (libero-spatial, libero-object, libero-goal, libero-long, libero)")?;
+        let suite_arg = self.suite.clone().context("--suite is required (libero-spatial, libero-object, libero-goal, libero-long, libero, robocasa)")?;
+        if suite_arg == "robocasa" {
+            crate::robocasa::check_run(&self.tasks)?;
+        }
         let suites = resolve_suites(&suite_arg)?;
         let mut protocol = Protocol::load(&self.protocol)?;
         if let Some(n) = self.max_steps {

@@ -4,7 +4,8 @@
 //! ([`records`]), success tables ([`summary`]), Rerun recordings ([`recording`]), the speed
 //! benchmark ([`bench`]), the scripted expert's coverage ([`expert`]) and demonstration
 //! datasets ([`dataset`], recorded by `record`, imported from LIBERO's HDF5 by [`import`]).
-//! Training on those datasets is [`train`]. [`run::evaluate`] joins the rest for one evaluation.
+//! Training on those datasets is [`train`]. RoboCasa's task registry and install check are
+//! [`robocasa`]. [`run::evaluate`] joins the rest for one evaluation.
 
 pub mod bench;
 pub mod cli;
@@ -20,6 +21,7 @@ pub mod recording;
 pub mod records;
 pub mod replay;
 pub mod report;
+pub mod robocasa;
 pub mod run;
 pub mod shard;
 pub mod stamp;

@@ -254,6 +254,7 @@ pub fn resolve_suites(name: &str) -> Result<Vec<Suite>> {
     }
     let mut valid: Vec<&str> = file.suite.iter().map(|s| s.name.as_str()).collect();
     valid.extend(file.group.iter().map(|g| g.name.as_str()));
+    valid.push("robocasa");
     bail!("unknown suite {name:?}; valid: {}", valid.join(", "))
 }
 

@@ -1,0 +1,264 @@
+//! RoboCasa's 24 atomic kitchen tasks under the paper's Human-50 protocol
+//! (`tasks/robocasa.toml`): the task registry (the paper's v0.2 names and abbreviations,
+//! horizons, the RoboCasa365 v1.0 equivalents), which scene each trial runs, and the check that
+//! a RoboCasa install with its kitchen assets is there, made before any worker starts or any
+//! output is written.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+const REGISTRY_TOML: &str = include_str!("../../tasks/robocasa.toml");
+
+/// What the paper's Human-50 evaluation fixes for every task.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoboCasaProtocol {
+    pub trials: usize,
+    /// (layout id, style id) of each evaluation scene.
+    pub scenes: Vec<[u32; 2]>,
+    pub obj_instance_split: String,
+    pub generative_textures: bool,
+    pub randomize_cameras: bool,
+    pub controller: String,
+    /// RoboCasa version ("0.2", "1.0") -> robot name in that version.
+    pub robot: BTreeMap<String, String>,
+    pub cameras: Vec<String>,
+    pub depth_cameras: Vec<String>,
+    pub image_size: usize,
+}
+
+/// One atomic task, by its v0.2 name (the paper's).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RoboCasaTask {
+    pub name: String,
+    /// The paper's column name in Table 1.
+    pub abbrev: String,
+    /// Step limit (v0.2's dataset registry).
+    pub horizon: usize,
+    /// The RoboCasa365 (v1.0) task that stands for it where only v1.0 is installed.
+    pub v1: String,
+    pub v1_horizon: usize,
+    /// v1.0's `fixture_id` for the door tasks whose v1.0 task takes any cabinet door.
+    pub v1_fixture: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Registry {
+    pub protocol: RoboCasaProtocol,
+    pub task: Vec<RoboCasaTask>,
+}
+
+impl Registry {
+    pub fn load() -> Registry {
+        toml::from_str(REGISTRY_TOML).expect("tasks/robocasa.toml is valid")
+    }
+
+    /// The tasks `--tasks` names (`all`, or comma-separated indices, index ranges `a-b`, v0.2
+    /// or v1.0 names, the paper's abbreviations, any case), in registry order.
+    pub fn select(&self, tasks: &str) -> Result<Vec<&RoboCasaTask>> {
+        if tasks == "all" {
+            return Ok(self.task.iter().collect());
+        }
+        let n = self.task.len();
+        let mut picked = vec![false; n];
+        for item in tasks.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let key = item.to_ascii_lowercase();
+            let range = item.split_once('-').and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)));
+            let found: Option<Vec<usize>> = match (item.parse::<usize>(), range) {
+                (Ok(i), _) => (i < n).then(|| vec![i]),
+                (_, Some((a, b))) => (a <= b && b < n).then(|| (a..=b).collect()),
+                _ => {
+                    let by_name = self.task.iter().position(|t| t.name.to_ascii_lowercase() == key || t.abbrev.to_ascii_lowercase() == key);
+                    let by_v1: Vec<usize> = (0..n).filter(|&i| self.task[i].v1.to_ascii_lowercase() == key).collect();
+                    if by_name.is_none() && by_v1.len() > 1 {
+                        let which: Vec<&str> = by_v1.iter().map(|&i| self.task[i].name.as_str()).collect();
+                        bail!("RoboCasa v1.0's {item} stands for {}: name one of them", which.join(" and "));
+                    }
+                    by_name.or(by_v1.first().copied()).map(|i| vec![i])
+                }
+            };
+            let Some(found) = found else {
+                bail!(
+                    "unknown RoboCasa task {item:?}: pass indices 0-{}, a task name (PnPCounterToCab, ...) or the paper's abbreviation (\"PnP CTC1\", ...); tasks/robocasa.toml lists them",
+                    n - 1
+                );
+            };
+            found.into_iter().for_each(|i| picked[i] = true);
+        }
+        if !picked.contains(&true) {
+            bail!("--tasks names no RoboCasa task");
+        }
+        Ok(self.task.iter().zip(picked).filter(|(_, p)| *p).map(|(t, _)| t).collect())
+    }
+
+    /// The (layout, style) scene trial `trial` runs: scenes in turn, so any multiple of their
+    /// number of trials is exactly stratified (50 trials: 10 per scene).
+    pub fn scene_for_trial(&self, trial: usize) -> [u32; 2] {
+        self.protocol.scenes[trial % self.protocol.scenes.len()]
+    }
+}
+
+/// A RoboCasa install the harness can drive: its interpreter, package folder and version.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Install {
+    pub python: PathBuf,
+    pub package_dir: PathBuf,
+    pub version: String,
+}
+
+/// The asset folders, under the package's `models/assets`, that RoboCasa's download fills;
+/// an env cannot be built without them.
+pub const ASSET_FOLDERS: [&str; 3] = ["textures", "fixtures", "objects/objaverse"];
+
+/// The interpreter of the user's RoboCasa stack: `$GEOPREDICT_ROBOCASA_PYTHON`, else
+/// `.venv/robocasa/bin/python` in the checkout.
+pub fn python(root: &Path) -> Option<PathBuf> {
+    match std::env::var_os("GEOPREDICT_ROBOCASA_PYTHON") {
+        Some(p) if !p.is_empty() => Some(PathBuf::from(p)),
+        _ => Some(root.join(".venv/robocasa/bin/python")).filter(|p| p.exists()),
+    }
+}
+
+/// Finds RoboCasa and its kitchen assets, or says in one line what is missing and how to get it.
+pub fn check_install(python: Option<&Path>) -> Result<Install> {
+    let Some(python) = python else {
+        bail!(
+            "RoboCasa is not installed: no .venv/robocasa and no $GEOPREDICT_ROBOCASA_PYTHON; install RoboCasa and its kitchen assets as README.md's \"RoboCasa\" section says, then run again"
+        );
+    };
+    let probe = "import os, robocasa; print(os.path.dirname(robocasa.__file__)); print(getattr(robocasa, '__version__', 'unknown'))";
+    let out = Command::new(python).args(["-c", probe]).output().with_context(|| format!("RoboCasa's Python {} does not start; fix $GEOPREDICT_ROBOCASA_PYTHON", python.display()))?;
+    if !out.status.success() {
+        bail!("{} cannot import robocasa; install RoboCasa into that environment (README.md, \"RoboCasa\") and run again", python.display());
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut lines = text.lines();
+    let (Some(dir), Some(version)) = (lines.next(), lines.next()) else {
+        bail!("{} printed no robocasa location; reinstall RoboCasa", python.display());
+    };
+    let package_dir = PathBuf::from(dir.trim());
+    let assets = package_dir.join("models/assets");
+    for folder in ASSET_FOLDERS {
+        let path = assets.join(folder);
+        let filled = std::fs::read_dir(&path).map(|mut d| d.next().is_some()).unwrap_or(false);
+        if !filled {
+            bail!(
+                "RoboCasa {} has no kitchen assets: {} is missing or empty; download them with `{} -m robocasa.scripts.download_kitchen_assets` and run again",
+                version.trim(),
+                path.display(),
+                python.display()
+            );
+        }
+    }
+    Ok(Install { python: python.to_path_buf(), package_dir, version: version.trim().to_string() })
+}
+
+/// `--suite robocasa`: checks the tasks, then the install, before any worker starts or any
+/// output is written. The RoboCasa env worker does not exist yet, so a run stops there too.
+pub fn check_run(tasks: &str) -> Result<()> {
+    let registry = Registry::load();
+    let picked = registry.select(tasks)?;
+    let install = check_install(python(&geopredict_envs::pyenv::project_root()).as_deref())?;
+    bail!(
+        "RoboCasa {} is installed ({}), but this harness has no RoboCasa env worker yet, so the {} task(s) cannot run; only LIBERO suites run today",
+        install.version,
+        install.package_dir.display(),
+        picked.len()
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn registry_holds_the_papers_24_tasks_in_its_column_order() {
+        let reg = Registry::load();
+        assert_eq!(reg.task.len(), 24);
+        let paper = std::fs::read_to_string(geopredict_envs::pyenv::project_root().join("tasks/paper/robocasa_human50_table1.csv")).unwrap();
+        let rows: Vec<(String, String)> = paper
+            .lines()
+            .skip(1)
+            .filter(|l| !l.starts_with("AVERAGE"))
+            .map(|l| {
+                let f: Vec<&str> = l.split(',').collect();
+                (f[0].to_string(), f[1].to_string())
+            })
+            .collect();
+        let ours: Vec<(String, String)> = reg.task.iter().map(|t| (t.abbrev.clone(), t.name.clone())).collect();
+        assert_eq!(ours, rows, "abbreviations and names in the paper's order");
+        let names: std::collections::HashSet<&str> = reg.task.iter().map(|t| t.name.as_str()).collect();
+        assert_eq!(names.len(), 24);
+        // v0.2's horizons (protocols.md): 500 but for these.
+        let long = [("PnPCounterToSink", 700), ("PnPCounterToMicrowave", 600), ("OpenDoubleDoor", 1000), ("CloseDoubleDoor", 700), ("CoffeeSetupMug", 600), ("CoffeeServeMug", 600), ("CoffeePressButton", 300)];
+        for t in &reg.task {
+            let want = long.iter().find(|(n, _)| *n == t.name).map_or(500, |(_, h)| *h);
+            assert_eq!(t.horizon, want, "{}", t.name);
+            assert!(t.v1_horizon >= 200, "{t:?}");
+        }
+    }
+
+    #[test]
+    fn trials_are_stratified_over_the_five_scenes() {
+        let reg = Registry::load();
+        assert_eq!(reg.protocol.scenes, [[1, 1], [2, 2], [4, 4], [6, 9], [7, 10]]);
+        let mut count: BTreeMap<[u32; 2], usize> = BTreeMap::new();
+        for trial in 0..reg.protocol.trials {
+            *count.entry(reg.scene_for_trial(trial)).or_default() += 1;
+        }
+        assert_eq!(count.len(), 5);
+        assert!(count.values().all(|&n| n == 10), "{count:?}");
+        assert_eq!(reg.scene_for_trial(0), [1, 1]);
+        assert_eq!(reg.scene_for_trial(7), [4, 4]);
+    }
+
+    #[test]
+    fn tasks_are_picked_by_index_name_v1_name_or_abbreviation() {
+        let reg = Registry::load();
+        let names = |arg: &str| reg.select(arg).unwrap().iter().map(|t| t.name.clone()).collect::<Vec<_>>();
+        assert_eq!(names("0"), ["PnPCounterToCab"]);
+        assert_eq!(names("TFM, pnp ctc1"), ["PnPCounterToCab", "TurnOffMicrowave"], "registry order, any case");
+        assert_eq!(names("PickPlaceCounterToCabinet"), ["PnPCounterToCab"]);
+        assert_eq!(names("StartCoffeeMachine"), ["CoffeePressButton"]);
+        let err = reg.select("OpenCabinet").unwrap_err().to_string();
+        assert!(err.contains("OpenSingleDoor and OpenDoubleDoor"), "{err}");
+        assert_eq!(names("1-2,0"), ["PnPCounterToCab", "PnPCabToCounter", "PnPCounterToSink"]);
+        assert_eq!(reg.select("all").unwrap().len(), 24);
+        let err = reg.select("PnPCounterToCabinet").unwrap_err().to_string();
+        assert!(err.contains("unknown RoboCasa task \"PnPCounterToCabinet\"") && err.contains("abbreviation"), "{err}");
+        assert!(reg.select("24").is_err() && reg.select("3-1").is_err() && reg.select(",").is_err());
+    }
+
+    #[test]
+    fn a_missing_install_or_missing_assets_is_one_line_naming_the_fix() {
+        let err = check_install(None).unwrap_err().to_string();
+        assert!(err.contains("RoboCasa is not installed") && err.contains("README.md"), "{err}");
+        assert!(!err.contains('\n'));
+        // An interpreter with a robocasa package whose asset folders were never downloaded
+        // (what pip installs: the code without the kitchens).
+        let dir = tempfile::tempdir().unwrap();
+        let pkg = dir.path().join("site/robocasa");
+        std::fs::create_dir_all(pkg.join("models/assets/textures")).unwrap();
+        std::fs::write(pkg.join("__init__.py"), "__version__ = '0.2.0'\n").unwrap();
+        let python = dir.path().join("python");
+        std::fs::write(&python, format!("#!/bin/sh\nPYTHONPATH={} exec python3 \"$@\"\n", dir.path().join("site").display())).unwrap();
+        let mut perms = std::fs::metadata(&python).unwrap().permissions();
+        std::os::unix::fs::PermissionsExt::set_mode(&mut perms, 0o755);
+        std::fs::set_permissions(&python, perms).unwrap();
+        let err = check_install(Some(&python)).unwrap_err().to_string();
+        assert!(err.contains("RoboCasa 0.2.0 has no kitchen assets"), "{err}");
+        assert!(err.contains("models/assets/textures is missing or empty") && err.contains("-m robocasa.scripts.download_kitchen_assets"), "{err}");
+        // With every asset folder filled, the install is found.
+        for folder in ASSET_FOLDERS {
+            std::fs::create_dir_all(pkg.join("models/assets").join(folder).join("x")).unwrap();
+        }
+        let install = check_install(Some(&python)).unwrap();
+        assert_eq!((install.version.as_str(), install.package_dir.canonicalize().unwrap()), ("0.2.0", pkg.canonicalize().unwrap()));
+    }
+}
