@@ -115,6 +115,8 @@ pub struct Report {
     pub alpha: f64,
     pub tasks: Vec<ReportRow>,
     pub suites: Vec<ReportRow>,
+    /// The run's RoboCasa tasks in the paper's Table 1 layout, beside its four methods.
+    pub robocasa_paper_layout: Option<crate::robocasa::PaperLayout>,
 }
 
 type Outcomes = BTreeMap<EpisodeKey, bool>;
@@ -244,6 +246,12 @@ pub fn build(args: &ReportArgs) -> Result<Report> {
             b.improvement = significant && b.gained > b.lost;
         }
     }
+    let robocasa: BTreeMap<String, (usize, usize)> =
+        summary.tasks.iter().filter(|r| r.suite == "robocasa").map(|r| (r.task_name.clone(), (r.successes, r.trials))).collect();
+    let robocasa_paper_layout = match robocasa.is_empty() {
+        true => None,
+        false => Some(crate::robocasa::paper_layout(&format!("this run (`{}`)", info.policy), &robocasa)?),
+    };
     Ok(Report {
         run: args.run.display().to_string(),
         run_info: info,
@@ -251,6 +259,7 @@ pub fn build(args: &ReportArgs) -> Result<Report> {
         alpha: args.alpha,
         tasks,
         suites,
+        robocasa_paper_layout,
     })
 }
 
@@ -326,6 +335,11 @@ impl Report {
         }
         if self.suites.iter().any(|r| !r.paper.is_empty()) {
             md.push_str("\nPaper: Table 2 of GeoPredict (CVPR 2026), 500 trials per suite (`tasks/paper/`; report.json has every method).\n");
+        }
+        if let Some(layout) = &self.robocasa_paper_layout {
+            md.push_str("\n## RoboCasa in the paper's layout\n\n");
+            md.push_str(&layout.markdown());
+            md.push_str("\nPaper: Table 1 of GeoPredict (CVPR 2026), Human-50, 50 trials per task (`tasks/paper/robocasa_human50_table1.csv`).\n");
         }
         md.push_str("\n## Tasks\n\n");
         let mut head = "| suite | task | success | trials | success % | Wilson 95 % | infra |".to_string();
@@ -604,6 +618,35 @@ mod tests {
         assert_eq!(report.suites[3].paper.get("GeoPredict"), Some(&94.0), "libero-long is the paper's libero_10");
         let b = all.baseline.as_ref().unwrap();
         assert_eq!((b.n, b.lost, b.gained, b.p_value), (8, 0, 0, 1.0), "a run against itself");
+    }
+
+    #[test]
+    fn robocasa_tasks_are_laid_out_as_the_papers_table_1() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut recs = Vec::new();
+        for (task, name, solved) in [(0, "PnPCounterToCab", 1), (23, "TurnOffMicrowave", 2)] {
+            for i in 0..4 {
+                let mut r = record(task, i, i < solved);
+                (r.suite, r.benchmark, r.task_name) = ("robocasa".into(), "robocasa".into(), name.into());
+                recs.push(r);
+            }
+        }
+        let run = folder(tmp.path(), "rc", &recs);
+        let report = build(&args(&run, None)).unwrap();
+        let layout = report.robocasa_paper_layout.as_ref().unwrap();
+        assert_eq!((layout.columns[0].as_str(), layout.columns[23].as_str(), layout.tasks_run), ("PnP CTC1", "TFM", 2));
+        assert_eq!(layout.rows[0].pct[0], Some(25.0));
+        assert_eq!(layout.rows[0].pct[23], Some(50.0));
+        assert!(layout.rows[0].pct[1..23].iter().all(Option::is_none));
+        assert_eq!(layout.rows[0].average, Some(37.5));
+        let geo = layout.rows.iter().find(|r| r.method == "GeoPredict").unwrap();
+        assert!((geo.average.unwrap() - (32.4 + 82.8) / 2.0).abs() < 1e-9, "the paper's average over the same two tasks");
+        let md = report.markdown();
+        assert!(md.contains("## RoboCasa in the paper's layout") && md.contains("Avg (2 of 24 tasks)"), "{md}");
+        assert!(md.contains("| this run (`zero`) | 25.0 | – |") && md.contains("| GeoPredict | 32.4 | 8.8 |"), "{md}");
+        // A LIBERO run has no such section.
+        let libero = folder(tmp.path(), "lib", &[record(0, 0, true)]);
+        assert!(build(&args(&libero, None)).unwrap().robocasa_paper_layout.is_none());
     }
 
     #[test]

@@ -8,10 +8,13 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use anyhow::{bail, Context, Result};
-use serde::Deserialize;
+use anyhow::{bail, ensure, Context, Result};
+use serde::{Deserialize, Serialize};
 
 const REGISTRY_TOML: &str = include_str!("../../tasks/robocasa.toml");
+/// The paper's Table 1 (Human-50): abbreviation, task, then one column per method, and an
+/// `AVERAGE` row over the 24 tasks.
+const PAPER_TABLE1_CSV: &str = include_str!("../../tasks/paper/robocasa_human50_table1.csv");
 
 /// What the paper's Human-50 evaluation fixes for every task.
 #[derive(Debug, Clone, Deserialize)]
@@ -101,6 +104,80 @@ impl Registry {
     /// number of trials is exactly stratified (50 trials: 10 per scene).
     pub fn scene_for_trial(&self, trial: usize) -> [u32; 2] {
         self.protocol.scenes[trial % self.protocol.scenes.len()]
+    }
+}
+
+/// One row of the paper's layout: success % per task in Table 1's column order (`None`: the
+/// task was not run), and the average over the tasks the table holds.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LayoutRow {
+    pub method: String,
+    pub pct: Vec<Option<f64>>,
+    pub average: Option<f64>,
+}
+
+/// A run's RoboCasa results as the paper prints them: the 24 abbreviations in Table 1's order
+/// and the average, our row first, then the paper's four methods.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PaperLayout {
+    pub columns: Vec<String>,
+    /// How many of the 24 tasks this run holds. Below 24, every row's average is over those
+    /// tasks only, so the rows stay comparable (the paper's own average is over all 24).
+    pub tasks_run: usize,
+    pub rows: Vec<LayoutRow>,
+}
+
+/// Lays out `ours` (task name as a record holds it -> (successes, trials)) beside the paper's
+/// Table 1. A name that is no RoboCasa task is an error (records from another suite).
+pub fn paper_layout(ours_label: &str, ours: &BTreeMap<String, (usize, usize)>) -> Result<PaperLayout> {
+    let registry = Registry::load();
+    let mut pct: Vec<Option<f64>> = vec![None; registry.task.len()];
+    for (name, &(successes, trials)) in ours {
+        let picked = registry.select(name).with_context(|| format!("a RoboCasa record names task {name:?}"))?;
+        ensure!(picked.len() == 1, "a RoboCasa record names {name:?}, which is not one task");
+        let i = registry.task.iter().position(|t| t == picked[0]).unwrap();
+        pct[i] = (trials > 0).then(|| 100.0 * successes as f64 / trials as f64);
+    }
+    let run: Vec<usize> = (0..pct.len()).filter(|&i| pct[i].is_some()).collect();
+    let mean_over_run = |v: &[Option<f64>]| -> Option<f64> {
+        (!run.is_empty()).then(|| run.iter().map(|&i| v[i].unwrap_or(0.0)).sum::<f64>() / run.len() as f64)
+    };
+    let mut rows = vec![LayoutRow { method: ours_label.to_string(), average: mean_over_run(&pct), pct }];
+
+    let mut csv = csv::Reader::from_reader(PAPER_TABLE1_CSV.as_bytes());
+    let methods: Vec<String> = csv.headers()?.iter().skip(2).map(String::from).collect();
+    let mut paper: Vec<Vec<Option<f64>>> = vec![vec![None; registry.task.len()]; methods.len()];
+    let mut paper_average: Vec<Option<f64>> = vec![None; methods.len()];
+    for line in csv.records() {
+        let line = line?;
+        let values: Vec<f64> = line.iter().skip(2).map(|v| v.parse().with_context(|| format!("paper Table 1 value {v:?}"))).collect::<Result<_>>()?;
+        let slot = registry.task.iter().position(|t| t.abbrev == line[0]);
+        for (m, v) in values.into_iter().enumerate() {
+            match slot {
+                Some(i) => paper[m][i] = Some(v),
+                None if &line[0] == "AVERAGE" => paper_average[m] = Some(v),
+                None => bail!("paper Table 1 has an unknown column {:?}", &line[0]),
+            }
+        }
+    }
+    for ((method, values), average_24) in methods.into_iter().zip(paper).zip(paper_average) {
+        let average = if run.len() == registry.task.len() { average_24 } else { mean_over_run(&values) };
+        rows.push(LayoutRow { method, pct: values, average });
+    }
+    Ok(PaperLayout { columns: registry.task.iter().map(|t| t.abbrev.clone()).collect(), tasks_run: run.len(), rows })
+}
+
+impl PaperLayout {
+    /// A Markdown table, 24 task columns and the average, one row per method.
+    pub fn markdown(&self) -> String {
+        let avg = if self.tasks_run == self.columns.len() { "Avg".to_string() } else { format!("Avg ({} of {} tasks)", self.tasks_run, self.columns.len()) };
+        let mut md = format!("| method | {} | {avg} |\n|---|{}---:|\n", self.columns.join(" | "), "---:|".repeat(self.columns.len()));
+        let cell = |v: Option<f64>| v.map_or("–".to_string(), |v| format!("{v:.1}"));
+        for r in &self.rows {
+            let cells: Vec<String> = r.pct.iter().map(|&v| cell(v)).collect();
+            md.push_str(&format!("| {} | {} | {} |\n", r.method, cells.join(" | "), cell(r.average)));
+        }
+        md
     }
 }
 
@@ -233,6 +310,24 @@ mod tests {
         let err = reg.select("PnPCounterToCabinet").unwrap_err().to_string();
         assert!(err.contains("unknown RoboCasa task \"PnPCounterToCabinet\"") && err.contains("abbreviation"), "{err}");
         assert!(reg.select("24").is_err() && reg.select("3-1").is_err() && reg.select(",").is_err());
+    }
+
+    #[test]
+    fn a_full_run_is_averaged_as_the_paper_averages_and_unknown_tasks_are_refused() {
+        let reg = Registry::load();
+        // All 24 tasks (by v0.2 name, as records hold them), task i solved in i of 24 trials.
+        let ours: BTreeMap<String, (usize, usize)> = reg.task.iter().enumerate().map(|(i, t)| (t.name.clone(), (i, 24))).collect();
+        let layout = paper_layout("ours", &ours).unwrap();
+        assert_eq!(layout.tasks_run, 24);
+        assert_eq!(layout.rows.iter().map(|r| r.method.as_str()).collect::<Vec<_>>(), ["ours", "BC-Transformer", "GWM", "pi0_reproduced", "GeoPredict"]);
+        assert!((layout.rows[0].average.unwrap() - 100.0 * 11.5 / 24.0).abs() < 1e-9);
+        assert_eq!(layout.rows[4].average, Some(52.4), "the paper's own 24-task average");
+        assert_eq!(layout.rows[4].pct[10], Some(67.6), "CB PS");
+        assert!(layout.markdown().lines().nth(0).unwrap().ends_with("| TFM | Avg |"));
+        assert_eq!(layout.markdown().lines().count(), 2 + 5);
+        let bad: BTreeMap<String, (usize, usize)> = [("task0".to_string(), (1, 2))].into();
+        let err = format!("{:#}", paper_layout("ours", &bad).unwrap_err());
+        assert!(err.contains("a RoboCasa record names task \"task0\"") && err.contains("unknown RoboCasa task"), "{err}");
     }
 
     #[test]
