@@ -198,8 +198,17 @@ fn outputs(dir: &Path, dtype: DType) -> anyhow::Result<Vec<Output>> {
     let mut out = Vec::new();
     for (name, ours, valid) in computed.outputs {
         // The compact-prefix fast path must sample the golden set's actions.
-        let reference = io.f32(if name == "sampled_actions.compact_prefix" { "sampled_actions" } else { &name })?;
-        let reference = if name.starts_with("kv_cache_") { reference.permute((1, 2, 0, 3, 4))? } else { reference };
+        // A per-layer line compares one layer of the reference's cache.
+        let (base, layer) = match name.split_once(".layer") {
+            Some((base, l)) => (base, Some(l.parse::<usize>()?)),
+            None => (name.as_str(), None),
+        };
+        let reference = io.f32(if base == "sampled_actions.compact_prefix" { "sampled_actions" } else { base })?;
+        let reference = if base.starts_with("kv_cache_") { reference.permute((1, 2, 0, 3, 4))? } else { reference };
+        let reference = match layer {
+            Some(l) => reference.narrow(2, l, 1)?,
+            None => reference,
+        };
         out.push(Output { name, ours, reference, valid });
     }
     Ok(out)
@@ -245,8 +254,15 @@ fn computations(model: &Pi0, case: &Case) -> anyhow::Result<Computed> {
         // [layers, B, L, kv, d] -> [B, L, layers, kv, d]
         Ok(Tensor::stack(&kv.iter().map(|t| t.narrow(1, 0, lp)).collect::<candle_core::Result<Vec<_>>>()?, 0)?.permute((1, 2, 0, 3, 4))?)
     };
-    out.push(("kv_cache_k".into(), by_token(&st.cache.k)?, valid.clone()));
-    out.push(("kv_cache_v".into(), by_token(&st.cache.v)?, valid));
+    let (k, v) = (by_token(&st.cache.k)?, by_token(&st.cache.v)?);
+    out.push(("kv_cache_k".into(), k.clone(), valid.clone()));
+    out.push(("kv_cache_v".into(), v.clone(), valid.clone()));
+    // Per layer: layer l's keys and values are projections of the hidden state entering it, so
+    // these lines show where in the prefix pass the error grows (layer 0: the embeddings').
+    for l in 0..st.cache.k.len() {
+        out.push((format!("kv_cache_k.layer{l}"), k.narrow(2, l, 1)?, valid.clone()));
+        out.push((format!("kv_cache_v.layer{l}"), v.narrow(2, l, 1)?, valid.clone()));
+    }
     out.push(("suffix_embs_t1".into(), model.embed_suffix(&inputs.state, noise, &vec![1.0; b])?, None));
     out.push(("v_t_at_t1".into(), model.velocity(&st, noise, 1.0)?, None));
     out.push(("sampled_actions".into(), model.denoise(&st, noise)?, None));

@@ -41,6 +41,13 @@ fn pi0_tiny_matches_jax_within_1e4_and_2e6_relative() {
         assert!(own > 0.0 && own < 2e-6 * line.ref_max_abs.max(1.0), "{name}: own rounding {own}");
     }
     assert!(report.all_within(), "{report}");
+    // One line per layer of the prefix pass's cache (the tiny LM has 4), whose largest error is
+    // the whole cache's.
+    for kv in ["kv_cache_k", "kv_cache_v"] {
+        let layers: Vec<f32> = (0..4).map(|l| report.get(&format!("{kv}.layer{l}")).unwrap_or_else(|| panic!("{kv}.layer{l} not checked"))).collect();
+        assert!(report.get(&format!("{kv}.layer4")).is_none());
+        assert_eq!(layers.iter().cloned().fold(0.0, f32::max), report.get(kv).unwrap(), "{kv}: {layers:?}");
+    }
 }
 
 /// The f64 model from the same weights: its error against the reference is the reference's
@@ -83,7 +90,8 @@ fn own_cases_at_other_dims_round_as_little_as_the_golden_set() {
     for (name, cfg) in [("siglip-32x1-p14", siglip), ("gqa-hd32", gqa), ("small", small)] {
         let report = geopredict_policy::golden::self_check(&cfg, 3).unwrap();
         println!("{name}:\n{report}");
-        assert_eq!(report.lines.len(), if cfg.image_keys.len() == 3 { 14 } else { 13 }, "{name}");
+        // One image-token line per camera, 11 others, and K and V of every LM layer.
+        assert_eq!(report.lines.len(), cfg.image_keys.len() + 11 + 2 * cfg.paligemma_lm.depth, "{name}");
         for l in &report.lines {
             assert!(l.max_abs_err <= 1e-4, "{name} {}: max_abs_err {}", l.name, l.max_abs_err);
             assert!(l.max_abs_err > 0.0 || l.name.starts_with("suffix_embs"), "{name} {}: f32 and f64 agree exactly: did both run in f32?", l.name);
