@@ -171,6 +171,18 @@ pub fn ensure_sentencepiece() -> Result<PathBuf> {
     ensure_tool_venv("sentencepiece", SENTENCEPIECE_LOCK)
 }
 
+/// robosuite 1.5 and mujoco 3.3 (the robot, controllers and mujoco RoboCasa365 pins), for the
+/// RoboCasa adapter's checks on a plain robosuite scene with RoboCasa's robot
+/// (`envs/python/tools/robocasa_adapter_check.py`); RoboCasa itself runs in the user's install.
+pub const ROBOSUITE15_LOCK: &str = include_str!("../python/requirements-robosuite15.txt");
+
+/// The venv holding robosuite 1.5, installed (with the EGL packages it renders with) on first use.
+pub fn ensure_robosuite15() -> Result<PathBuf> {
+    let venv = venv_base().join("robosuite15");
+    ensure_venv("robosuite15", ROBOSUITE15_LOCK, &venv, true)?;
+    Ok(venv)
+}
+
 /// Returns the stack's venv, installing it (and the EGL packages) first if needed.
 /// Safe to call from several processes at once: installs are serialised by a file lock.
 pub fn ensure(stack: Stack) -> Result<PythonEnv> {

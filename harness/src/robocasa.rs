@@ -32,6 +32,21 @@ pub struct RoboCasaProtocol {
     pub cameras: Vec<String>,
     pub depth_cameras: Vec<String>,
     pub image_size: usize,
+    /// Where a kitchen mounts each camera on the robot, for the adapter's checks on a plain scene.
+    pub camera_mounts: BTreeMap<String, CameraMount>,
+}
+
+/// A camera fixed to a robot body (RoboCasa's `CAM_CONFIGS`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraMount {
+    pub parent_body: String,
+    /// In the parent body's frame.
+    pub pos: [f64; 3],
+    /// w, x, y, z.
+    pub quat: [f64; 4],
+    /// Vertical field of view in degrees (`None`: the robot model's own).
+    pub fovy: Option<f64>,
 }
 
 /// One atomic task, by its v0.2 name (the paper's).
@@ -293,6 +308,12 @@ mod tests {
         assert!(count.values().all(|&n| n == 10), "{count:?}");
         assert_eq!(reg.scene_for_trial(0), [1, 1]);
         assert_eq!(reg.scene_for_trial(7), [4, 4]);
+        // Every camera the protocol renders has a mount, with a unit quaternion.
+        for cam in &reg.protocol.cameras {
+            let mount = reg.protocol.camera_mounts.get(cam).unwrap_or_else(|| panic!("{cam} has no mount"));
+            let norm: f64 = mount.quat.iter().map(|q| q * q).sum::<f64>().sqrt();
+            assert!((norm - 1.0).abs() < 1e-5, "{cam}: |quat| = {norm}");
+        }
     }
 
     #[test]
