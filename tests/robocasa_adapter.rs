@@ -2,10 +2,18 @@
 //! scene with RoboCasa365's robot (PandaOmron, its default HYBRID_MOBILE_BASE controller) and the
 //! protocol's cameras mounted where a kitchen mounts them: the 12-D action built from a 7-D arm
 //! command holds base and torso, the observation has the protocol's cameras, sizes and depth,
-//! and the keypoints and camera poses agree. The kitchens themselves cannot be installed here.
+//! and the keypoints and camera poses agree; and a RoboCasa env worker (the real binary on the
+//! `robocasa` stack) builds, steps and observes trials of that scene through pyo3. The kitchens
+//! themselves cannot be installed here.
+
+mod common;
 
 use std::process::Command;
+use std::time::Duration;
 
+use geopredict_envs::messages::{FromWorker, KitchenScene, KitchenSpec, StepActions, StepRequest, ToWorker};
+use geopredict_envs::pyenv::{PythonEnv, Stack};
+use geopredict_harness::workers::{Event, WorkerPool};
 use serde_json::Value;
 
 fn f(v: &Value) -> f64 {
@@ -70,4 +78,101 @@ fn a_7d_arm_command_drives_the_arm_of_robocasas_robot_and_holds_its_base() {
         let (u, v, z) = (f(&c["eef_pixel"][0]), f(&c["eef_pixel"][1]), f(&c["eef_pixel"][2]));
         assert!(z > 0.0 && (0.0..n).contains(&u) && (0.0..n).contains(&v), "{name}: end effector at ({u}, {v}), depth {z}");
     }
+}
+
+/// The next message of worker 0, or a panic with its log.
+fn next_message(pool: &WorkerPool) -> FromWorker {
+    match pool.recv_timeout(Duration::from_secs(300)).expect("the worker answered within 5 minutes") {
+        Event::Message { msg: FromWorker::Failed { message }, .. } if !message.contains("7 numbers") && !message.contains("LIBERO tasks only") => {
+            panic!("the worker failed: {message}")
+        }
+        Event::Message { msg, .. } => msg,
+        Event::Lost { reason, .. } => panic!("worker lost: {reason}: {}", std::fs::read_to_string(pool.log_path(0)).unwrap_or_default()),
+    }
+}
+
+fn plain_trial(seed: u64) -> KitchenSpec {
+    let protocol = geopredict_harness::robocasa::Registry::load().protocol;
+    KitchenSpec {
+        env_name: "Lift".into(),
+        robocasa_version: "1.0".into(),
+        robot: protocol.robot["1.0"].clone(),
+        scene: KitchenScene::PlainLift { camera_mounts: protocol.camera_mounts.clone() },
+        seed,
+        obj_instance_split: protocol.obj_instance_split.clone(),
+        generative_textures: protocol.generative_textures,
+        randomize_cameras: protocol.randomize_cameras,
+        render_size: protocol.image_size,
+        cameras: protocol.cameras.clone(),
+        depth_cameras: protocol.depth_cameras.clone(),
+        fixture_id: None,
+    }
+}
+
+#[test]
+fn a_robocasa_worker_builds_steps_and_observes_one_env_per_trial() {
+    let venv = geopredict_envs::pyenv::ensure_robosuite15().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut pool = WorkerPool::spawn_exe(&common::bin(), 1, &PythonEnv { stack: Stack::RoboCasa, venv }, tmp.path()).unwrap();
+    let FromWorker::Hello(hello) = next_message(&pool) else { panic!("no Hello first") };
+    assert_eq!(hello.packages["robosuite"], "1.5.2", "{:?}", hello.packages);
+    assert_eq!(hello.packages["robocasa"], "missing", "{:?}", hello.packages);
+
+    let size = plain_trial(0).render_size;
+    let mut first_depth = None;
+    // Three trials in one worker: each builds its own env (no in-env rebuild), and each one's
+    // depth is whole (robosuite 1.5's hard reset returned broken depth frames here).
+    for seed in 0..3 {
+        pool.send(0, &ToWorker::StartKitchen(plain_trial(seed)));
+        let FromWorker::KitchenStarted(started) = next_message(&pool) else { panic!("trial {seed} did not start") };
+        assert_eq!(started.episode.action_dim, 12, "PandaOmron's full action");
+        assert_eq!((started.episode.layout_id, started.episode.style_id), (None, None));
+        assert_eq!(started.episode.objects.len(), 1);
+        assert!(started.env_build_s > 0.0);
+        let names: Vec<&str> = started.obs.cameras.iter().map(|c| c.name.as_str()).collect();
+        assert_eq!(names, ["robot0_agentview_left", "robot0_agentview_right", "robot0_eye_in_hand"]);
+        for cam in &started.obs.cameras {
+            assert_eq!((cam.height, cam.width, cam.rgb.len()), (size, size, size * size * 3), "{}", cam.name);
+            if cam.name == "robot0_eye_in_hand" {
+                assert!(cam.depth_m.is_empty(), "the wrist camera renders no depth");
+            } else {
+                assert_eq!(cam.depth_m.len(), size * size, "{}", cam.name);
+                let (lo, hi) = cam.depth_m.iter().fold((f32::MAX, f32::MIN), |(lo, hi), &d| (lo.min(d), hi.max(d)));
+                assert!(lo > 0.1 && hi < 20.0, "trial {seed} {}: depth {lo} - {hi} m", cam.name);
+            }
+        }
+        // Every trial starts from the scene's initial pose, not where the last trial's pushes
+        // left the arm (a fresh env): its depth view equals the first trial's but where the
+        // seeded cube placement differs.
+        let depth = started.obs.cameras[0].depth_m.clone();
+        match &first_depth {
+            None => first_depth = Some(depth),
+            Some(d0) => {
+                let moved = d0.iter().zip(&depth).filter(|(a, b)| (*a - *b).abs() > 0.02).count();
+                assert!(moved < depth.len() / 30, "trial {seed} starts elsewhere: {moved} of {} depth pixels differ", depth.len());
+            }
+        }
+
+        // Ten steps of +x in the base frame with the gripper open: the hand moves forward.
+        let x0 = started.obs.eef_pos[0];
+        let push = vec![vec![1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]; 10];
+        pool.send(0, &ToWorker::Step(StepRequest { actions: StepActions::Given(push), observe_each_step: false }));
+        let FromWorker::Stepped(stepped) = next_message(&pool) else { panic!("trial {seed}: no Stepped") };
+        assert_eq!((stepped.steps_run, stepped.done), (10, false), "the cube is not lifted by pushing past it");
+        assert!(stepped.obs.eef_pos[0] > x0 + 0.05, "hand x {x0} -> {}", stepped.obs.eef_pos[0]);
+    }
+
+    // A 6-D command and an expert step are refused in one line each, and the worker answers the
+    // next trial.
+    let bad = StepActions::Given(vec![vec![0.0; 6]]);
+    pool.send(0, &ToWorker::Step(StepRequest { actions: bad, observe_each_step: false }));
+    let FromWorker::Failed { message } = next_message(&pool) else { panic!("a 6-D command was accepted") };
+    assert!(message.contains("7 numbers"), "{message}");
+    pool.send(0, &ToWorker::StartKitchen(plain_trial(7)));
+    assert!(matches!(next_message(&pool), FromWorker::KitchenStarted(_)));
+    pool.send(0, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps: 1 }, observe_each_step: false }));
+    let FromWorker::Failed { message } = next_message(&pool) else { panic!("an expert step ran on RoboCasa") };
+    assert!(message.contains("LIBERO tasks only"), "{message}");
+    pool.send(0, &ToWorker::Shutdown);
+    pool.shutdown();
 }

@@ -231,20 +231,11 @@ class LiberoTaskEnv:
 
     def observe(self):
         """The current observation: raw (OpenGL-order) frames, metric depth and geometry."""
-        from robosuite.utils import camera_utils as cu
+        import camera_readout
 
         sim = self.env.sim
         obs = self.obs
-        cams = []
-        for name in self.cameras:
-            depth = cu.get_real_depth_map(sim, obs[f"{name}_depth"])
-            cams.append({
-                "name": name,
-                "rgb": obs[f"{name}_image"],
-                "depth": np.ascontiguousarray(depth, dtype=np.float32),
-                "intrinsics": cu.get_camera_intrinsic_matrix(sim, name, self.render_size, self.render_size),
-                "cam_to_world": cu.get_camera_extrinsic_matrix(sim, name),
-            })
+        cams = [camera_readout.read(sim, obs, name, self.render_size, with_depth=True) for name in self.cameras]
         keypoints = np.concatenate([sim.data.xanchor[self.joint_ids], obs["robot0_eef_pos"][None, :]], axis=0)
         return {
             "cameras": cams,

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 5;
+pub const WORKER_PROTOCOL_VERSION: u32 = 6;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -102,9 +102,94 @@ pub struct ReplayRequest {
     pub demo_index: usize,
 }
 
+/// One RoboCasa trial, as a worker on the RoboCasa stack builds it: a fresh env per trial, so
+/// the trial's seed alone fixes the style's draws, the object instances and their placements.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KitchenSpec {
+    /// The task's class in the installed RoboCasa (v0.2's name, or the v1.0 task standing for it).
+    pub env_name: String,
+    /// The installed RoboCasa's version; picks the robot's controller as that version's own
+    /// evaluation builds it.
+    pub robocasa_version: String,
+    /// `PandaMobile` (v0.2) or `PandaOmron` (v1.0).
+    pub robot: String,
+    pub scene: KitchenScene,
+    pub seed: u64,
+    /// `B`: the held-out object instances.
+    pub obj_instance_split: String,
+    pub generative_textures: bool,
+    pub randomize_cameras: bool,
+    pub render_size: usize,
+    pub cameras: Vec<String>,
+    /// The cameras that also render metric depth (the others' `depth_m` is empty).
+    pub depth_cameras: Vec<String>,
+    /// v1.0's `fixture_id` (a `FixtureType` name) for door tasks that would otherwise take any door.
+    pub fixture_id: Option<String>,
+}
+
+/// Where a trial runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum KitchenScene {
+    /// A RoboCasa kitchen of this layout and style.
+    Kitchen { layout_id: u32, style_id: u32 },
+    /// robosuite's Lift table with the protocol's robot, controller and these camera mounts
+    /// (what a kitchen mounts on the robot): the adapter where no kitchen assets are installed.
+    PlainLift { camera_mounts: BTreeMap<String, CameraMount> },
+}
+
+/// A camera fixed to a robot body (RoboCasa's `CAM_CONFIGS`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraMount {
+    pub parent_body: String,
+    /// In the parent body's frame.
+    pub pos: [f64; 3],
+    /// w, x, y, z.
+    pub quat: [f64; 4],
+    /// Vertical field of view in degrees (`None`: the robot model's own).
+    pub fovy: Option<f64>,
+}
+
+/// Answer to [`ToWorker::StartKitchen`]: the env is built and reset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KitchenStarted {
+    pub episode: KitchenEpisode,
+    pub env_build_s: f64,
+    pub obs: Observation,
+}
+
+/// What a RoboCasa episode ran in, for its record.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KitchenEpisode {
+    /// The env's instruction (`get_ep_meta()["lang"]`).
+    pub lang: String,
+    /// `None` on the plain scene.
+    pub layout_id: Option<u32>,
+    pub style_id: Option<u32>,
+    pub objects: Vec<KitchenObject>,
+    /// How the controller was configured (RoboCasa version dependent).
+    pub controller: String,
+    /// The env's full action size (12 on PandaOmron), built from each 7-D arm command.
+    pub action_dim: usize,
+}
+
+/// One object instance placed in a kitchen episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KitchenObject {
+    /// The task's name for it (`obj`, `container`, ...).
+    pub name: String,
+    pub category: String,
+    /// Its model file below RoboCasa's `objects/` folder: which instance of the category.
+    pub instance: String,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ToWorker {
     Reset(ResetRequest),
+    /// RoboCasa workers: build and reset the env of one trial (steps then take 7-D arm commands
+    /// in [`StepActions::Given`]).
+    StartKitchen(KitchenSpec),
     Step(StepRequest),
     /// Which task of `benchmark` a LIBERO demonstration file belongs to.
     IdentifyDemos { benchmark: String, file: PathBuf },
@@ -179,6 +264,7 @@ pub enum FromWorker {
     /// Answer to `IdentifyDemos`: the task, and the file's demos in order.
     DemoFile { task_index: usize, demos: Vec<String> },
     Replayed(Replayed),
+    KitchenStarted(KitchenStarted),
     /// The request failed inside the simulator (a Python exception): an infrastructure failure.
     Failed { message: String },
 }
@@ -193,7 +279,8 @@ pub struct CameraObs {
     /// Row-major HxWx3 RGB.
     #[serde(with = "serde_bytes")]
     pub rgb: Vec<u8>,
-    /// Row-major HxW metric depth in metres (distance along the optical axis).
+    /// Row-major HxW metric depth in metres (distance along the optical axis); empty for a
+    /// camera that renders none (RoboCasa's wrist camera).
     #[serde(with = "f32_bytes")]
     pub depth_m: Vec<f32>,
     /// Pinhole intrinsics K (pixels).

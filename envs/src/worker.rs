@@ -1,5 +1,6 @@
-//! The env worker: a process that embeds CPython, owns one LIBERO env on its main thread and
-//! answers [`ToWorker`] requests read from stdin with [`FromWorker`] frames on its stdout.
+//! The env worker: a process that embeds CPython, owns one env on its main thread (a LIBERO
+//! task's, or on the `robocasa` stack one RoboCasa trial's) and answers [`ToWorker`] requests
+//! read from stdin with [`FromWorker`] frames on its stdout.
 //!
 //! Python (and MuJoCo's C code) may print to fd 1 at any time, so at start the protocol
 //! stream is moved to a private duplicate of fd 1 and fd 1 is pointed at stderr.
@@ -12,13 +13,15 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use pyo3::prelude::*;
 
+use crate::bridge::load_bridge;
 use crate::framing::{read_frame, write_frame};
-use crate::libero::{identify_demo_file, load_bridge, LiberoEnv};
+use crate::libero::{identify_demo_file, LiberoEnv};
 use crate::messages::{
-    EnvSpec, EpisodeStarted, FromWorker, Hello, ReplayRequest, Replayed, ResetRequest, StepActions, StepRequest, Stepped, ToWorker,
-    WORKER_PROTOCOL_VERSION,
+    EnvSpec, EpisodeStarted, ExpertStep, FromWorker, Hello, KitchenSpec, KitchenStarted, Observation, ReplayRequest, Replayed, ResetRequest,
+    StepActions, StepRequest, Stepped, ToWorker, WORKER_PROTOCOL_VERSION,
 };
-use crate::pyenv::PythonEnv;
+use crate::pyenv::{PythonEnv, Stack};
+use crate::robocasa::KitchenEnv;
 
 /// Runs the worker until `Shutdown` or the end of stdin. Call on the process's main thread.
 pub fn run(python: &PythonEnv) -> Result<()> {
@@ -40,20 +43,29 @@ pub fn run(python: &PythonEnv) -> Result<()> {
             &mut out,
             &FromWorker::Hello(Hello { protocol_version: WORKER_PROTOCOL_VERSION, pid: std::process::id(), packages }),
         )?;
+        let robocasa = python.stack == Stack::RoboCasa;
         let mut env: Option<LiberoEnv> = None;
+        let mut kitchen: Option<KitchenEnv> = None;
         loop {
             let Some(msg) = read_frame::<_, ToWorker>(&mut input)? else { return Ok(()) };
             let reply = match msg {
                 ToWorker::Shutdown => return Ok(()),
+                ToWorker::StartKitchen(spec) if robocasa => start_kitchen(&bridge, &mut kitchen, &spec).map(FromWorker::KitchenStarted),
+                ToWorker::Step(req) if robocasa => step(kitchen.as_ref(), &req).map(FromWorker::Stepped),
+                _ if robocasa => Err(anyhow::anyhow!("this worker runs RoboCasa kitchens: only StartKitchen and Step requests")),
                 ToWorker::Reset(req) => reset(&bridge, &mut env, &req).map(FromWorker::EpisodeStarted),
-                ToWorker::Step(req) => step(&env, &req).map(FromWorker::Stepped),
+                ToWorker::Step(req) => step(env.as_ref(), &req).map(FromWorker::Stepped),
                 ToWorker::IdentifyDemos { benchmark, file } => identify_demo_file(&bridge, &benchmark, &file)
                     .map(|(task_index, demos)| FromWorker::DemoFile { task_index, demos }),
                 ToWorker::Replay(req) => replay(&bridge, &mut env, &req).map(FromWorker::Replayed),
+                ToWorker::StartKitchen(_) => Err(anyhow::anyhow!("this worker runs the {} LIBERO stack, not RoboCasa", python.stack)),
             };
             let reply = reply.unwrap_or_else(|e| {
                 // The env may be half-broken after an exception: rebuild it on the next reset.
                 if let Some(old) = env.take() {
+                    old.close();
+                }
+                if let Some(old) = kitchen.take() {
                     old.close();
                 }
                 FromWorker::Failed { message: format!("{e:#}") }
@@ -61,6 +73,23 @@ pub fn run(python: &PythonEnv) -> Result<()> {
             write_frame(&mut out, &reply)?;
         }
     })
+}
+
+/// Builds and resets a RoboCasa trial's env, closing the previous trial's first.
+fn start_kitchen<'py>(
+    bridge: &Bound<'py, pyo3::types::PyModule>,
+    kitchen: &mut Option<KitchenEnv<'py>>,
+    spec: &KitchenSpec,
+) -> Result<KitchenStarted> {
+    if let Some(old) = kitchen.take() {
+        old.close();
+    }
+    let t = Instant::now();
+    let (env, episode) = KitchenEnv::start(bridge, spec)?;
+    let env_build_s = t.elapsed().as_secs_f64();
+    let obs = env.observe()?;
+    *kitchen = Some(env);
+    Ok(KitchenStarted { episode, env_build_s, obs })
 }
 
 /// The env for `spec`, built unless the worker already has it; with the build time.
@@ -110,7 +139,45 @@ fn replay<'py>(bridge: &Bound<'py, pyo3::types::PyModule>, env: &mut Option<Libe
     Ok(Replayed { task: e.task.clone(), demo, observations, actions })
 }
 
-fn step(env: &Option<LiberoEnv<'_>>, req: &StepRequest) -> Result<Stepped> {
+/// What a step request needs of an env.
+trait StepEnv {
+    fn step(&self, action: &[f64]) -> Result<bool>;
+    fn observe(&self) -> Result<Observation>;
+    fn expert_step(&self) -> Result<(bool, ExpertStep)>;
+    fn expert_label_step(&self, action: &[f64]) -> Result<(bool, ExpertStep)>;
+}
+
+impl StepEnv for LiberoEnv<'_> {
+    fn step(&self, action: &[f64]) -> Result<bool> {
+        LiberoEnv::step(self, action)
+    }
+    fn observe(&self) -> Result<Observation> {
+        LiberoEnv::observe(self)
+    }
+    fn expert_step(&self) -> Result<(bool, ExpertStep)> {
+        LiberoEnv::expert_step(self)
+    }
+    fn expert_label_step(&self, action: &[f64]) -> Result<(bool, ExpertStep)> {
+        LiberoEnv::expert_label_step(self, action)
+    }
+}
+
+impl StepEnv for KitchenEnv<'_> {
+    fn step(&self, action: &[f64]) -> Result<bool> {
+        KitchenEnv::step(self, action)
+    }
+    fn observe(&self) -> Result<Observation> {
+        KitchenEnv::observe(self)
+    }
+    fn expert_step(&self) -> Result<(bool, ExpertStep)> {
+        bail!("the scripted expert drives LIBERO tasks only (tasks/expert.toml); RoboCasa has none")
+    }
+    fn expert_label_step(&self, _action: &[f64]) -> Result<(bool, ExpertStep)> {
+        self.expert_step()
+    }
+}
+
+fn step(env: Option<&impl StepEnv>, req: &StepRequest) -> Result<Stepped> {
     let Some(e) = env else { bail!("step before any successful reset") };
     let mut steps_run = 0;
     let mut done = false;

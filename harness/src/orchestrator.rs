@@ -755,6 +755,7 @@ fn message_name(msg: &FromWorker) -> &'static str {
         FromWorker::Stepped(_) => "Stepped",
         FromWorker::DemoFile { .. } => "DemoFile",
         FromWorker::Replayed(_) => "Replayed",
+        FromWorker::KitchenStarted(_) => "KitchenStarted",
         FromWorker::Failed { .. } => "Failed",
     }
 }

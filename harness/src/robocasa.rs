@@ -11,6 +11,8 @@ use std::process::Command;
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
+pub use geopredict_envs::messages::CameraMount;
+
 const REGISTRY_TOML: &str = include_str!("../../tasks/robocasa.toml");
 /// The paper's Table 1 (Human-50): abbreviation, task, then one column per method, and an
 /// `AVERAGE` row over the 24 tasks.
@@ -34,19 +36,6 @@ pub struct RoboCasaProtocol {
     pub image_size: usize,
     /// Where a kitchen mounts each camera on the robot, for the adapter's checks on a plain scene.
     pub camera_mounts: BTreeMap<String, CameraMount>,
-}
-
-/// A camera fixed to a robot body (RoboCasa's `CAM_CONFIGS`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CameraMount {
-    pub parent_body: String,
-    /// In the parent body's frame.
-    pub pos: [f64; 3],
-    /// w, x, y, z.
-    pub quat: [f64; 4],
-    /// Vertical field of view in degrees (`None`: the robot model's own).
-    pub fovy: Option<f64>,
 }
 
 /// One atomic task, by its v0.2 name (the paper's).

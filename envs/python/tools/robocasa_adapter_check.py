@@ -1,6 +1,7 @@
 """The RoboCasa adapter (envs/python/robocasa_bridge.py) on a plain robosuite scene with RoboCasa's
 robot: robosuite 1.5's Lift with PandaOmron, its default HYBRID_MOBILE_BASE controller (OSC_POSE
-arm in the base frame) and the protocol's cameras mounted where a kitchen mounts them. Prints one
+arm in the base frame) and the protocol's cameras mounted where a kitchen mounts them, built by
+the bridge's `make_plain_lift` as a RoboCasa worker builds it. Prints one
 JSON object of what the harness relies on; tests/robocasa_adapter.rs asserts on it.
 
 usage: robocasa_adapter_check.py ROOT
@@ -19,39 +20,18 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import robocasa_bridge as rb  # noqa: E402
 import robosuite  # noqa: E402
-from robosuite.controllers import load_composite_controller_config  # noqa: E402
-from robosuite.environments.manipulation.lift import Lift  # noqa: E402
 
 with open(os.path.join(root, "tasks", "robocasa.toml"), "rb") as f:
     protocol = tomllib.load(f)["protocol"]
 robot_name = protocol["robot"]["1.0"]
 cameras, depth_cameras, size = protocol["cameras"], protocol["depth_cameras"], protocol["image_size"]
 
-
-class MountedLift(Lift):
-    """Lift with the protocol's robot-mounted cameras added before the model compiles."""
-
-    def _load_model(self):
-        super()._load_model()
-        rb.attach_cameras(self.model.worldbody, protocol["camera_mounts"])
-
-
-env = MountedLift(
-    robots=robot_name,
-    controller_configs=load_composite_controller_config(controller=None, robot=robot_name),
-    has_renderer=False,
-    has_offscreen_renderer=True,
-    use_camera_obs=True,
-    camera_names=cameras,
-    camera_heights=size,
-    camera_widths=size,
-    camera_depths=[c in depth_cameras for c in cameras],
-    ignore_done=True,
-    # Without the hard reset's sim rebuild: with it, robosuite 1.5 on EGL here returned depth
-    # frames partly uninitialised (values of 1e32) in some runs; the kitchen worker, whose every
-    # reset rebuilds the sim, has that to solve.
-    hard_reset=False,
-)
+# The worker's own construction of the plain scene (no kitchen assets here).
+env, _controller = rb.make_plain_lift({
+    "robot": robot_name, "robocasa_version": "1.0", "seed": 0,
+    "scene": {"kind": "plain_lift", "camera_mounts": protocol["camera_mounts"]},
+    "render_size": size, "cameras": cameras, "depth_cameras": depth_cameras,
+})
 obs = env.reset()
 robot = env.robots[0]
 start = rb.observe(env, obs, cameras, depth_cameras, size)
