@@ -13,18 +13,9 @@ import numpy as np
 
 
 def package_versions():
-    """Versions stamped on every result, as the LIBERO bridge stamps its stack's."""
-    import sys
-    from importlib import metadata
+    import bridge_common
 
-    out = {}
-    for name in ["robocasa", "robosuite", "mujoco", "numpy"]:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "missing"
-    out["python"] = sys.version.split()[0]
-    return out
+    return bridge_common.package_versions(["robocasa", "robosuite", "mujoco", "numpy"])
 
 
 def attach_cameras(worldbody, mounts):
@@ -67,10 +58,10 @@ def observe(env, obs, cameras, depth_cameras, size):
     depth for `depth_cameras`, each camera's intrinsics and pose, the arm's state in the robot
     base's frame (what OSC_POSE with input_ref_frame=base commands), and 8 keypoints in the
     world frame (the 7 arm joint anchors and the end effector)."""
-    import camera_readout
+    import bridge_common
 
     sim = env.sim
-    cams = [camera_readout.read(sim, obs, name, size, with_depth=name in depth_cameras) for name in cameras]
+    cams = [bridge_common.read_camera(sim, obs, name, size, with_depth=name in depth_cameras) for name in cameras]
     robot = env.robots[0]
     prefix = robot.robot_model.naming_prefix
     joint_ids = [sim.model.joint_name2id(j) for j in robot.robot_joints]

@@ -15,7 +15,7 @@ use pyo3::types::{PyList, PyModule};
 use crate::messages::{CameraObs, Observation};
 use crate::pyenv::{PythonEnv, Stack};
 
-const CAMERA_READOUT_SOURCE: &str = include_str!("../python/camera_readout.py");
+const COMMON_SOURCE: &str = include_str!("../python/bridge_common.py");
 
 /// Makes the venv importable in the embedded interpreter and loads the bridge module of its
 /// stack (LIBERO's for `reference`/`current`, RoboCasa's for `robocasa`). `site.addsitedir`
@@ -29,7 +29,7 @@ pub fn load_bridge<'py>(py: Python<'py>, env: &PythonEnv) -> Result<Bound<'py, P
     sys.setattr("executable", env.python().to_string_lossy().as_ref())?;
     sys.setattr("argv", PyList::new(py, ["geopredict-eval-worker"])?)?;
     // The bridges import their helpers by name: register those in sys.modules first.
-    register(py, CAMERA_READOUT_SOURCE, c"camera_readout.py", c"camera_readout")?;
+    register(py, COMMON_SOURCE, c"bridge_common.py", c"bridge_common")?;
     match env.stack {
         Stack::Reference | Stack::Current => {
             register(py, crate::libero::EXPERT_SOURCE, c"libero_expert.py", c"libero_expert")?;
@@ -103,7 +103,7 @@ fn matrix<const R: usize, const C: usize>(obj: &Bound<'_, PyAny>) -> Result<[[f6
     Ok(m)
 }
 
-/// One camera of `camera_readout.read`; a camera without a `depth` entry gets empty `depth_m`.
+/// One camera of `bridge_common.read_camera`; a camera without a `depth` entry gets empty `depth_m`.
 fn read_camera(cam: &Bound<'_, PyAny>) -> Result<CameraObs> {
     let name: String = cam.get_item("name")?.extract()?;
     let rgb = cam.get_item("rgb")?.extract::<PyReadonlyArray3<u8>>()?;
