@@ -241,13 +241,14 @@ pub fn check_install(python: Option<&Path>) -> Result<Install> {
 }
 
 /// `--suite robocasa`: checks the tasks, then the install, before any worker starts or any
-/// output is written. The RoboCasa env worker does not exist yet, so a run stops there too.
+/// output is written. The orchestrator does not send RoboCasa trials to a worker yet, so a run
+/// stops there too.
 pub fn check_run(tasks: &str) -> Result<()> {
     let registry = Registry::load();
     let picked = registry.select(tasks)?;
     let install = check_install(python(&geopredict_envs::pyenv::project_root()).as_deref())?;
     bail!(
-        "RoboCasa {} is installed ({}), but this harness has no RoboCasa env worker yet, so the {} task(s) cannot run; only LIBERO suites run today",
+        "RoboCasa {} is installed ({}), but the orchestrator does not run RoboCasa trials yet (its env worker exists, the episode loop does not send it trials), so the {} task(s) cannot run; only LIBERO suites run today",
         install.version,
         install.package_dir.display(),
         picked.len()
