@@ -176,3 +176,72 @@ fn a_robocasa_worker_builds_steps_and_observes_one_env_per_trial() {
     pool.send(0, &ToWorker::Shutdown);
     pool.shutdown();
 }
+
+/// The orchestrator's side of `--suite robocasa`, through `run::evaluate_plan` as the CLI
+/// calls it: RoboCasa365's plan for two tasks (two trials each), each trial's kitchen swapped
+/// for the plain Lift scene (no kitchen assets here), run by the shipped GeoPredict checkpoint
+/// through a real RoboCasa worker: trials start with `StartKitchen`, the policy is fed the three
+/// cameras and the base-frame state, and records, run.json and the report say which version
+/// and task names ran and what each trial ran in.
+#[test]
+fn the_orchestrator_runs_robocasa_trials_and_records_what_each_ran_in() {
+    use clap::Parser;
+    use geopredict_harness::robocasa::{Install, Registry, RoboCasaRun};
+
+    let venv = geopredict_envs::pyenv::ensure_robosuite15().unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let ckpt = geopredict_envs::pyenv::project_root().join("checkpoints/geopredict-small-libero-object");
+    let cli = geopredict_harness::cli::Cli::try_parse_from([
+        "geopredict-eval", "--suite", "libero-object", "--policy", "geopredict", "--checkpoint", ckpt.to_str().unwrap(),
+        "--trials", "2", "--rerun", "all", "--out", out.to_str().unwrap(),
+    ])
+    .unwrap();
+    let mut spec = cli.run.lower().unwrap();
+    // What `--suite robocasa --tasks "PnP CTC1,TFM" --trials 2 --max-steps 12` makes of a
+    // RoboCasa 1.0 install, with the robosuite 1.5 venv standing for it.
+    let registry = Registry::load();
+    let install = Install { python: venv.join("bin/python"), package_dir: venv.clone(), version: "1.0.0".into() };
+    spec.robocasa = Some(RoboCasaRun { install, series: "1.0".into(), tasks: vec![0, 23] });
+    spec.protocol = registry.protocol("1.0");
+    spec.protocol.max_steps.values_mut().for_each(|v| *v = 12);
+    spec.suites.clear();
+    spec.tasks = None;
+    spec.stack = Stack::RoboCasa;
+    let mut plan = geopredict_harness::run::plan(&spec).unwrap();
+    assert_eq!(plan.len(), 4);
+    let env_names: Vec<String> = plan.iter().map(|e| e.kitchen.as_ref().unwrap().spec.env_name.clone()).collect();
+    assert_eq!(env_names, ["PickPlaceCounterToCabinet", "PickPlaceCounterToCabinet", "TurnOffMicrowave", "TurnOffMicrowave"]);
+    for e in &mut plan {
+        let k = e.kitchen.as_mut().unwrap();
+        k.spec.scene = KitchenScene::PlainLift { camera_mounts: registry.protocol.camera_mounts.clone() };
+        k.spec.env_name = "Lift".into();
+    }
+    std::env::set_var("GEOPREDICT_WORKER_EXE", common::bin());
+    let interrupted = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let ev = geopredict_harness::run::evaluate_plan(&spec, plan, interrupted, false).unwrap();
+    assert_eq!((ev.new_episodes, ev.all_infra.as_deref()), (4, None));
+
+    let mut records = common::records(&out);
+    records.sort_by_key(|r| (r["task_index"].as_u64(), r["init_state_index"].as_u64()));
+    assert_eq!(records.len(), 4);
+    for (r, (task, trial)) in records.iter().zip([("PnPCounterToCab", 0), ("PnPCounterToCab", 1), ("TurnOffMicrowave", 0), ("TurnOffMicrowave", 1)]) {
+        assert_eq!((r["suite"].as_str(), r["task_name"].as_str(), r["init_state_index"].as_u64()), (Some("robocasa"), Some(task), Some(trial)), "{r}");
+        assert_eq!((r["instruction"].as_str(), r["steps"].as_u64(), r["success"].as_bool()), (Some("lift the cube"), Some(12), Some(false)), "{r}");
+        assert_eq!((r["failure_kind"].as_str(), r["protocol"].as_str(), r["seed"].as_u64()), (Some("policy"), Some("robocasa-human50"), Some(trial)), "{r}");
+        let k = &r["kitchen"];
+        assert_eq!((k["robocasa_version"].as_str(), k["env_name"].as_str(), k["robot"].as_str()), (Some("1.0.0"), Some("Lift"), Some("PandaOmron")), "{k}");
+        assert!(k["layout_id"].is_null() && k["objects"][0]["category"] == "cube" && k["controller"].as_str().unwrap().contains("OSC_POSE"), "{k}");
+    }
+    let info: Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!((info["robocasa"]["version"].as_str(), info["robocasa"]["task_names"].as_str()), (Some("1.0.0"), Some("1.0")), "{info}");
+    assert_eq!(info["python_stack"], "robocasa");
+    // One recording per trial, wrist camera without depth.
+    let rrds = std::fs::read_dir(out.join("recordings")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "rrd")).count();
+    assert_eq!(rrds, 4);
+    // The report lays the two tasks out as the paper's Table 1 and says what stood for them.
+    let report = common::eval_ok(&["report", out.to_str().unwrap()]);
+    let md = String::from_utf8_lossy(&report.stdout).to_string();
+    assert!(md.contains("## RoboCasa in the paper's layout") && md.contains("Avg (2 of 24 tasks)"), "{md}");
+    assert!(md.contains("RoboCasa 1.0.0, RoboCasa365's tasks standing for the paper's v0.2 tasks"), "{md}");
+}

@@ -321,6 +321,9 @@ impl RecordArgs {
         if self.run.no_render {
             bail!("record keeps camera frames and depth: drop --no-render");
         }
+        if self.run.suite.as_deref() == Some("robocasa") {
+            bail!("record makes datasets of LIBERO demonstrations (the scripted expert's); RoboCasa's are its own human datasets");
+        }
         if self.image_size < 16 {
             bail!("--image-size must be at least 16 pixels");
         }
@@ -413,6 +416,9 @@ pub struct RunSpec {
     /// With `--policy ws://..`.
     pub server: Option<crate::openpi_ws::client::ClientSettings>,
     pub shard: Option<crate::shard::Shard>,
+    /// `--suite robocasa`: the install and the tasks (then `suites` is empty and `protocol` is
+    /// RoboCasa's Human-50, built from `tasks/robocasa.toml`).
+    pub robocasa: Option<crate::robocasa::RoboCasaRun>,
 }
 
 /// Refuses expert settings outside their ranges, in one line each.
@@ -429,13 +435,36 @@ fn check_expert_settings(e: &ExpertSettings) -> Result<()> {
 pub const POLICIES: [&str; 5] = ["zero", "zero-predicting", "expert", "pi0", "geopredict"];
 
 impl RunArgs {
+    /// What a RoboCasa run cannot take, refused before the install is looked for.
+    fn check_robocasa_flags(&self) -> Result<()> {
+        if self.protocol != "openpi" && self.protocol != crate::robocasa::PROTOCOL_NAME {
+            bail!("--protocol {} is a LIBERO protocol: RoboCasa runs under its Human-50 protocol (tasks/robocasa.toml); drop --protocol", self.protocol);
+        }
+        if self.init_states.is_some() {
+            bail!("--init-states is for LIBERO suites: a RoboCasa trial is fixed by its index (scene k mod 5, seed)");
+        }
+        if self.policy.as_deref() == Some("expert") {
+            bail!("the scripted expert solves LIBERO tasks only (tasks/expert.toml); use --policy pi0|geopredict|ws://HOST:PORT for RoboCasa");
+        }
+        if self.no_render || self.fast_render {
+            bail!("--no-render and --fast-render are for LIBERO suites");
+        }
+        Ok(())
+    }
+
     pub fn lower(&self) -> Result<RunSpec> {
         let suite_arg = self.suite.clone().context("--suite is required (libero-spatial, libero-object, libero-goal, libero-long, libero, robocasa)")?;
         if suite_arg == "robocasa" {
-            crate::robocasa::check_run(&self.tasks)?;
+            self.check_robocasa_flags()?;
         }
-        let suites = resolve_suites(&suite_arg)?;
-        let mut protocol = Protocol::load(&self.protocol)?;
+        let robocasa = match suite_arg.as_str() {
+            "robocasa" => Some(crate::robocasa::prepare_run(&self.tasks)?),
+            _ => None,
+        };
+        let (suites, mut protocol) = match &robocasa {
+            Some(r) => (Vec::new(), crate::robocasa::Registry::load().protocol(&r.series)),
+            None => (resolve_suites(&suite_arg)?, Protocol::load(&self.protocol)?),
+        };
         if let Some(n) = self.max_steps {
             if n == 0 {
                 bail!("--max-steps must be at least 1");
@@ -449,10 +478,12 @@ impl RunArgs {
             protocol.fast_render = true;
         }
         let num_tasks = suites.iter().map(|s| s.tasks).min().unwrap_or(0);
-        let tasks = parse_tasks(&self.tasks, num_tasks)?;
-        let available = match &self.init_states {
-            Some(path) => npy_rows(path)?,
-            None => suites.iter().map(|s| s.init_states).min().unwrap_or(0),
+        let tasks = if robocasa.is_some() { None } else { parse_tasks(&self.tasks, num_tasks)? };
+        let available = match (&self.init_states, &robocasa) {
+            (Some(path), _) => npy_rows(path)?,
+            // A RoboCasa trial is a seed and a scene: as many as asked for.
+            (None, Some(_)) => usize::MAX,
+            (None, None) => suites.iter().map(|s| s.init_states).min().unwrap_or(0),
         };
         if self.first_trial >= available {
             bail!("--first-trial {} is out of range: init states are 0..{}", self.first_trial, available.saturating_sub(1));
@@ -553,7 +584,8 @@ impl RunArgs {
             no_normalize: self.no_normalize,
             protocol,
             init_states: self.init_states.clone(),
-            stack: self.stack,
+            stack: if robocasa.is_some() { geopredict_envs::pyenv::Stack::RoboCasa } else { self.stack },
+            robocasa,
             rerun: if self.rerun_connect.is_some() && self.rerun == KeepRecordings::Failures { KeepRecordings::All } else { self.rerun },
             rerun_connect: self.rerun_connect.clone(),
             rerun_max: self.rerun_max.0,
@@ -637,6 +669,21 @@ mod tests {
         let mut v = vec!["geopredict-eval"];
         v.extend_from_slice(extra);
         Cli::try_parse_from(v)?.run.lower()
+    }
+
+    #[test]
+    fn robocasa_refuses_libero_only_flags_before_looking_for_its_install() {
+        for (flags, want) in [
+            (&["--protocol", "lerobot"][..], "--protocol lerobot is a LIBERO protocol"),
+            (&["--init-states", "x.npy"][..], "--init-states is for LIBERO suites"),
+            (&["--policy", "expert"][..], "the scripted expert solves LIBERO tasks only"),
+            (&["--fast-render"][..], "--no-render and --fast-render are for LIBERO suites"),
+        ] {
+            let mut a = vec!["--suite", "robocasa"];
+            a.extend_from_slice(flags);
+            let err = args(&a).unwrap_err().to_string();
+            assert!(err.contains(want), "{flags:?}: {err}");
+        }
     }
 
     #[test]

@@ -12,7 +12,8 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Result};
 use geopredict_envs::messages::{
-    EnvSpec, ExpertSpec, FixturePose, FromWorker, Observation, ResetRequest, StepActions, StepRequest, TaskInfo, ToWorker, WORKER_PROTOCOL_VERSION,
+    EnvSpec, ExpertSpec, FixturePose, FromWorker, KitchenEpisode, KitchenSpec, Observation, ResetRequest, StepActions, StepRequest, TaskInfo, ToWorker,
+    WORKER_PROTOCOL_VERSION,
 };
 use geopredict_envs::pyenv::PythonEnv;
 use geopredict_policy::Policy;
@@ -21,7 +22,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use crate::dataset::DatasetWriter;
 use crate::protocol::{Protocol, Suite};
 use crate::recording::{Recorder, RecorderMsg};
-use crate::records::{EpisodeRecord, FailureKind, RunDir};
+use crate::records::{EpisodeRecord, FailureKind, KitchenRecord, RunDir};
 use crate::transform::{policy_keypoints, policy_observation};
 use crate::workers::{Event, WorkerPool};
 
@@ -89,6 +90,17 @@ pub struct EpisodePlan {
     pub max_steps: usize,
     /// Where the protocol's fixture table puts the fixtures for this init state (or empty).
     pub fixtures: Vec<FixturePose>,
+    /// A RoboCasa trial (`init_state_index` is then the trial index): the worker builds this
+    /// env instead of resetting a LIBERO task.
+    pub kitchen: Option<KitchenTrial>,
+}
+
+/// One RoboCasa trial of a plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KitchenTrial {
+    /// The paper's (v0.2) task name, which records and tables use whatever version runs it.
+    pub task: String,
+    pub spec: KitchenSpec,
 }
 
 /// Expands suites × tasks × init states into episodes, in the order the tables list them.
@@ -128,6 +140,7 @@ pub fn plan_episodes(
                         Some(t) => t.poses(task_index, init_state_index)?,
                         None => Vec::new(),
                     },
+                    kitchen: None,
                 });
             }
         }
@@ -180,6 +193,8 @@ struct Running {
     sent: Vec<Vec<f32>>,
     /// Keypoints at this episode's earlier policy calls, oldest first (GeoPredict's history).
     keypoint_history: Vec<Vec<[f32; 3]>>,
+    /// What a RoboCasa trial's env reported when it started.
+    kitchen: Option<KitchenEpisode>,
 }
 
 /// Past policy calls whose keypoints are kept per episode: GeoPredict reads its
@@ -394,24 +409,12 @@ impl Orchestrator<'_> {
                 w.start_failures = 0;
                 Slot::Idle
             }
-            (Slot::Busy(mut ep), FromWorker::EpisodeStarted(s)) => {
-                ep.env_build_s = s.env_build_s.unwrap_or(0.0);
-                ep.last_eef = s.obs.eef_pos;
-                if let Some(r) = self.recorder {
-                    r.send(RecorderMsg::Start {
-                        id: ep.rec_id,
-                        suite: ep.plan.suite.clone(),
-                        task_index: ep.plan.env.task_index,
-                        init_state_index: ep.plan.init_state_index,
-                        description: describe_episode(&ep.plan, &s.task),
-                    });
-                    r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(s.obs.clone()), executed: None, phase: None });
-                }
-                if let Some(d) = self.dataset.as_deref_mut() {
-                    d.start(ep.rec_id, &ep.plan, &s.task, &s.obs);
-                }
-                ep.task = Some(s.task);
-                Slot::NeedsActions(ep, Box::new(s.obs))
+            (Slot::Busy(ep), FromWorker::EpisodeStarted(s)) if ep.plan.kitchen.is_none() => self.started(ep, s.task, s.obs, s.env_build_s.unwrap_or(0.0)),
+            (Slot::Busy(mut ep), FromWorker::KitchenStarted(s)) if ep.plan.kitchen.is_some() => {
+                let name = ep.plan.kitchen.as_ref().map(|k| k.task.clone()).unwrap_or_default();
+                let task = TaskInfo { name, instruction: s.episode.lang.clone(), num_init_states: 0 };
+                ep.kitchen = Some(s.episode);
+                self.started(ep, task, s.obs, s.env_build_s)
             }
             (Slot::Busy(mut ep), FromWorker::Stepped(s)) => {
                 if !s.expert.is_empty() {
@@ -454,6 +457,28 @@ impl Orchestrator<'_> {
         Ok(())
     }
 
+    /// An episode's env is ready: its first observation goes to recordings and the dataset,
+    /// and the episode waits for its first actions.
+    fn started(&mut self, mut ep: Box<Running>, task: TaskInfo, obs: Observation, env_build_s: f64) -> Slot {
+        ep.env_build_s = env_build_s;
+        ep.last_eef = obs.eef_pos;
+        if let Some(r) = self.recorder {
+            r.send(RecorderMsg::Start {
+                id: ep.rec_id,
+                suite: ep.plan.suite.clone(),
+                task_index: ep.plan.env.task_index,
+                init_state_index: ep.plan.init_state_index,
+                description: describe_episode(&ep.plan, &task, ep.kitchen.as_ref()),
+            });
+            r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(obs.clone()), executed: None, phase: None });
+        }
+        if let Some(d) = self.dataset.as_deref_mut() {
+            d.start(ep.rec_id, &ep.plan, &task, &obs);
+        }
+        ep.task = Some(task);
+        Slot::NeedsActions(ep, Box::new(obs))
+    }
+
     /// Worker `id` crashed, hung, raised or broke its pipe: its episode (if any) is retried or
     /// recorded as infra, and a fresh process takes the slot.
     fn lose_worker(&mut self, pool: &mut WorkerPool, w: &mut WorkerState, id: usize, book: &mut Book, reason: &str) -> Result<()> {
@@ -483,7 +508,10 @@ impl Orchestrator<'_> {
             }
             Actor::Policy(_) => None,
         };
-        pool.send(id, &ToWorker::Reset(reset_request(self.protocol, &plan, expert)));
+        match &plan.kitchen {
+            Some(k) => pool.send(id, &ToWorker::StartKitchen(k.spec.clone())),
+            None => pool.send(id, &ToWorker::Reset(reset_request(self.protocol, &plan, expert))),
+        }
         let rec_id = self.next_rec_id.get();
         self.next_rec_id.set(rec_id + 1);
         Running {
@@ -499,6 +527,7 @@ impl Orchestrator<'_> {
             rec_id,
             sent: Vec::new(),
             keypoint_history: Vec::new(),
+            kitchen: None,
         }
     }
 
@@ -611,6 +640,7 @@ impl Orchestrator<'_> {
             policy: self.policy_id.clone(),
             protocol: self.protocol.name.clone(),
             protocol_hash: self.protocol_hash.clone(),
+            kitchen: ep.plan.kitchen.as_ref().map(|k| KitchenRecord::new(&k.spec, ep.kitchen.as_ref())),
         }
     }
 
@@ -741,11 +771,29 @@ fn take_next(queue: &mut VecDeque<(EpisodePlan, u32)>, env: Option<&EnvSpec>) ->
 }
 
 /// The task card of a recording.
-fn describe_episode(plan: &EpisodePlan, task: &TaskInfo) -> String {
-    format!(
-        "# {}\n\n{} task {}: `{}`, init state {}, seed {}, at most {} policy steps",
-        task.instruction, plan.suite, plan.env.task_index, task.name, plan.init_state_index, plan.seed, plan.max_steps
-    )
+fn describe_episode(plan: &EpisodePlan, task: &TaskInfo, kitchen: Option<&KitchenEpisode>) -> String {
+    match (&plan.kitchen, kitchen) {
+        (Some(k), Some(e)) => {
+            let objects: Vec<String> = e.objects.iter().map(|o| format!("{} ({}: {})", o.name, o.category, o.instance)).collect();
+            format!(
+                "# {}\n\nRoboCasa {} `{}` (`{}`), trial {}, seed {}, layout {:?} style {:?}, objects {}, at most {} policy steps",
+                task.instruction,
+                k.spec.robocasa_version,
+                task.name,
+                k.spec.env_name,
+                plan.init_state_index,
+                plan.seed,
+                e.layout_id,
+                e.style_id,
+                objects.join(", "),
+                plan.max_steps
+            )
+        }
+        _ => format!(
+            "# {}\n\n{} task {}: `{}`, init state {}, seed {}, at most {} policy steps",
+            task.instruction, plan.suite, plan.env.task_index, task.name, plan.init_state_index, plan.seed, plan.max_steps
+        ),
+    }
 }
 
 fn message_name(msg: &FromWorker) -> &'static str {

@@ -92,6 +92,10 @@ pub struct Protocol {
     /// (`tasks/fixtures/<name>/`). Absent: where this protocol's own reset puts them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fixture_poses: Option<String>,
+    /// A task registry that fixes the rest of the episode (RoboCasa's scenes, robot, objects:
+    /// `robocasa` is `tasks/robocasa.toml`); its text is part of the hash.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_registry: Option<String>,
 }
 
 /// Fixture poses per task and init state, as `tasks/fixtures/<name>/<benchmark>.json` holds them.
@@ -200,6 +204,9 @@ impl Protocol {
         h.update(serde_json::to_vec(self).expect("protocol serialises"));
         for (_, _, text) in BUILTIN_FIXTURES.iter().filter(|(n, _, _)| Some(*n) == self.fixture_poses.as_deref()) {
             h.update(text.as_bytes());
+        }
+        if self.task_registry.as_deref() == Some("robocasa") {
+            h.update(crate::robocasa::REGISTRY_TOML.as_bytes());
         }
         h.finalize().iter().take(6).map(|b| format!("{b:02x}")).collect()
     }

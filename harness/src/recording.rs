@@ -465,7 +465,10 @@ fn log_camera(rec: &rerun::RecordingStream, cam: &CameraObs) -> Result<()> {
         .with_camera_xyz(rerun::components::ViewCoordinates::RDF);
     rec.log(format!("{base}/image"), &pinhole)?;
     rec.log(format!("{base}/image/rgb"), &rerun::EncodedImage::from_file_contents(jpeg(&cam.rgb, w, h)?))?;
-    rec.log(format!("{base}/image/depth"), &depth_image(&cam.depth_m, w, h))?;
+    // Cameras without depth (RoboCasa's wrist camera) send none.
+    if !cam.depth_m.is_empty() {
+        rec.log(format!("{base}/image/depth"), &depth_image(&cam.depth_m, w, h))?;
+    }
     Ok(())
 }
 

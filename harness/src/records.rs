@@ -49,6 +49,46 @@ pub struct EpisodeRecord {
     pub policy: String,
     pub protocol: String,
     pub protocol_hash: String,
+    /// A RoboCasa trial: which kitchen, objects and version it ran (absent for LIBERO).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kitchen: Option<KitchenRecord>,
+}
+
+/// What a RoboCasa episode ran in: the version and task class, the scene the trial fixed and
+/// the object instances the env drew.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KitchenRecord {
+    pub robocasa_version: String,
+    /// The installed task class (v0.2's name, or the v1.0 task standing for `task_name`).
+    pub env_name: String,
+    pub robot: String,
+    pub layout_id: Option<u32>,
+    pub style_id: Option<u32>,
+    pub fixture_id: Option<String>,
+    /// Empty when the env never started (an infra failure).
+    pub objects: Vec<geopredict_envs::messages::KitchenObject>,
+    pub controller: Option<String>,
+}
+
+impl KitchenRecord {
+    /// From the trial's spec and, once the env started, what it reported.
+    pub fn new(spec: &geopredict_envs::messages::KitchenSpec, started: Option<&geopredict_envs::messages::KitchenEpisode>) -> KitchenRecord {
+        let (layout_id, style_id) = match (&spec.scene, started) {
+            (_, Some(e)) => (e.layout_id, e.style_id),
+            (geopredict_envs::messages::KitchenScene::Kitchen { layout_id, style_id }, None) => (Some(*layout_id), Some(*style_id)),
+            (geopredict_envs::messages::KitchenScene::PlainLift { .. }, None) => (None, None),
+        };
+        KitchenRecord {
+            robocasa_version: spec.robocasa_version.clone(),
+            env_name: spec.env_name.clone(),
+            robot: spec.robot.clone(),
+            layout_id,
+            style_id,
+            fixture_id: spec.fixture_id.clone(),
+            objects: started.map(|e| e.objects.clone()).unwrap_or_default(),
+            controller: started.map(|e| e.controller.clone()),
+        }
+    }
 }
 
 impl EpisodeRecord {
@@ -90,6 +130,9 @@ pub struct RunInfo {
     /// A partial merge: the plan's shards it did not have, as `i/n`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub missing_shards: Vec<String>,
+    /// `--suite robocasa`: the RoboCasa that ran and whose task names.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robocasa: Option<crate::robocasa::RoboCasaStamp>,
 }
 
 pub const EPISODES_FILE: &str = "episodes.jsonl";
@@ -385,6 +428,7 @@ pub(crate) mod tests {
             policy: "zero".into(),
             protocol: "openpi".into(),
             protocol_hash: "abc".into(),
+            kitchen: None,
         }
     }
 
@@ -406,6 +450,7 @@ pub(crate) mod tests {
             shard: None,
             merged_from: vec![],
             missing_shards: vec![],
+            robocasa: None,
         }
     }
 

@@ -340,6 +340,15 @@ impl Report {
             md.push_str("\n## RoboCasa in the paper's layout\n\n");
             md.push_str(&layout.markdown());
             md.push_str("\nPaper: Table 1 of GeoPredict (CVPR 2026), Human-50, 50 trials per task (`tasks/paper/robocasa_human50_table1.csv`).\n");
+            if let Some(rc) = &self.run_info.robocasa {
+                md.push_str(&match rc.task_names.as_str() {
+                    "1.0" => format!(
+                        "This run: RoboCasa {}, RoboCasa365's tasks standing for the paper's v0.2 tasks (`tasks/robocasa.toml`, column `v1`; their horizons are v1.0's): not the paper's envs.\n",
+                        rc.version
+                    ),
+                    _ => format!("This run: RoboCasa {}, the paper's v0.2 tasks.\n", rc.version),
+                });
+            }
         }
         md.push_str("\n## Tasks\n\n");
         let mut head = "| suite | task | success | trials | success % | Wilson 95 % | infra |".to_string();

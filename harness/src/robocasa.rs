@@ -8,12 +8,19 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+use std::ops::Range;
+
 use anyhow::{bail, ensure, Context, Result};
+use geopredict_envs::messages::{EnvSpec, KitchenScene, KitchenSpec};
+use geopredict_envs::pyenv::{PythonEnv, Stack};
 use serde::{Deserialize, Serialize};
+
+use crate::orchestrator::{EpisodePlan, KitchenTrial};
+use crate::protocol::{ImageTransform, Protocol, SeedRule, StateLayout, SuccessRule};
 
 pub use geopredict_envs::messages::CameraMount;
 
-const REGISTRY_TOML: &str = include_str!("../../tasks/robocasa.toml");
+pub(crate) const REGISTRY_TOML: &str = include_str!("../../tasks/robocasa.toml");
 /// The paper's Table 1 (Human-50): abbreviation, task, then one column per method, and an
 /// `AVERAGE` row over the 24 tasks.
 const PAPER_TABLE1_CSV: &str = include_str!("../../tasks/paper/robocasa_human50_table1.csv");
@@ -54,11 +61,50 @@ pub struct RoboCasaTask {
     pub v1_fixture: Option<String>,
 }
 
+/// What the policy is fed and how often it replans (`[policy]`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySettings {
+    pub replan_steps: usize,
+    pub seed: u64,
+    pub seed_rule: SeedRule,
+    pub image_transform: ImageTransform,
+    pub policy_image_size: usize,
+    pub state: StateLayout,
+    /// robosuite camera name -> the policy's image key.
+    pub policy_cameras: BTreeMap<String, String>,
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Registry {
     pub protocol: RoboCasaProtocol,
+    pub policy: PolicySettings,
     pub task: Vec<RoboCasaTask>,
+}
+
+/// The protocol's name in records and tables.
+pub const PROTOCOL_NAME: &str = "robocasa-human50";
+
+/// Which task names an installed RoboCasa has: `0.2` (v0.2's, the paper's) or `1.0`
+/// (RoboCasa365's), from its version string.
+pub fn series(version: &str) -> Result<&'static str> {
+    match version.split('.').next() {
+        Some("0") => Ok("0.2"),
+        Some("1") => Ok("1.0"),
+        _ => bail!("RoboCasa {version} is neither 0.x (the paper's v0.2 task names) nor 1.x (RoboCasa365); install one of them (README.md, \"RoboCasa\")"),
+    }
+}
+
+impl RoboCasaTask {
+    /// The installed series' task class and its horizon: v0.2's own, or the v1.0 task that
+    /// stands for it.
+    pub fn env_name(&self, series: &str) -> (&str, usize) {
+        match series {
+            "1.0" => (&self.v1, self.v1_horizon),
+            _ => (&self.name, self.horizon),
+        }
+    }
 }
 
 impl Registry {
@@ -102,6 +148,45 @@ impl Registry {
             bail!("--tasks names no RoboCasa task");
         }
         Ok(self.task.iter().zip(picked).filter(|(_, p)| *p).map(|(t, _)| t).collect())
+    }
+
+    /// The run's protocol for an install of `series`: the policy settings above, the env's
+    /// cameras and size, and each task's step limit by the name the install runs it under. The
+    /// hash covers this whole file (scenes, robot, object split), not only these fields.
+    pub fn protocol(&self, series: &str) -> Protocol {
+        let p = &self.policy;
+        Protocol {
+            name: PROTOCOL_NAME.to_string(),
+            description: format!(
+                "RoboCasa Human-50 ({} task names): {} trials per task over {} fixed scenes, object split {}, {} px cameras, replan every {} steps",
+                if series == "1.0" { "RoboCasa365 v1.0" } else { "v0.2" },
+                self.protocol.trials,
+                self.protocol.scenes.len(),
+                self.protocol.obj_instance_split,
+                self.protocol.image_size,
+                p.replan_steps
+            ),
+            // RoboCasa's rollouts act from the first step: the kitchen worker has no wait phase.
+            wait_steps: 0,
+            wait_action: Vec::new(),
+            replan_steps: p.replan_steps,
+            default_trials: self.protocol.trials,
+            seed: p.seed,
+            seed_rule: p.seed_rule,
+            success: SuccessRule::Done,
+            render_size: self.protocol.image_size,
+            cameras: self.protocol.cameras.clone(),
+            hard_reset: false,
+            reset_sim_data: false,
+            fast_render: false,
+            image_transform: p.image_transform,
+            policy_image_size: p.policy_image_size,
+            state: p.state,
+            policy_cameras: p.policy_cameras.clone(),
+            max_steps: self.task.iter().map(|t| t.env_name(series)).map(|(n, h)| (n.to_string(), h)).collect(),
+            fixture_poses: None,
+            task_registry: Some("robocasa".into()),
+        }
     }
 
     /// The (layout, style) scene trial `trial` runs: scenes in turn, so any multiple of their
@@ -240,19 +325,103 @@ pub fn check_install(python: Option<&Path>) -> Result<Install> {
     Ok(Install { python: python.to_path_buf(), package_dir, version: version.trim().to_string() })
 }
 
-/// `--suite robocasa`: checks the tasks, then the install, before any worker starts or any
-/// output is written. The orchestrator does not send RoboCasa trials to a worker yet, so a run
-/// stops there too.
-pub fn check_run(tasks: &str) -> Result<()> {
+impl Install {
+    /// The worker's Python environment: the folder above the interpreter's `bin/` (a venv or a
+    /// conda env; the worker checks its Python version against the embedded one).
+    pub fn python_env(&self) -> Result<PythonEnv> {
+        let venv = self.python.parent().and_then(Path::parent).filter(|d| d.join("lib").is_dir()).with_context(|| {
+            format!("{} is not inside a venv or conda env (no lib/ beside its bin/); point $GEOPREDICT_ROBOCASA_PYTHON at that environment's bin/python", self.python.display())
+        })?;
+        Ok(PythonEnv { stack: Stack::RoboCasa, venv: venv.to_path_buf() })
+    }
+}
+
+/// A `--suite robocasa` run: the install found, the task names it has, the tasks picked.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RoboCasaRun {
+    pub install: Install,
+    /// `0.2` or `1.0` ([`series`]).
+    pub series: String,
+    /// Registry indices, in registry order.
+    pub tasks: Vec<usize>,
+}
+
+/// What results say about the RoboCasa that ran (`run.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoboCasaStamp {
+    pub version: String,
+    /// `1.0`: RoboCasa365's tasks stood for the paper's v0.2 tasks (`tasks/robocasa.toml`).
+    pub task_names: String,
+    pub package_dir: PathBuf,
+}
+
+impl RoboCasaRun {
+    pub fn stamp(&self) -> RoboCasaStamp {
+        RoboCasaStamp { version: self.install.version.clone(), task_names: self.series.clone(), package_dir: self.install.package_dir.clone() }
+    }
+
+    /// One episode per task and trial, tasks in registry order: trial k of every task runs
+    /// scene k mod 5 with seed `protocol.episode_seed(k)`, so the same trial index is the same
+    /// kitchen for every task and every policy. Step limits come from `protocol.max_steps`
+    /// (`--max-steps` overrides them there).
+    pub fn plan(&self, protocol: &Protocol, trials: Range<usize>) -> Result<Vec<EpisodePlan>> {
+        let registry = Registry::load();
+        let settings = &registry.protocol;
+        let robot = settings.robot.get(&self.series).with_context(|| format!("tasks/robocasa.toml names no robot for RoboCasa {}", self.series))?;
+        let mut plan = Vec::new();
+        for &task_index in &self.tasks {
+            let task = &registry.task[task_index];
+            let (env_name, _) = task.env_name(&self.series);
+            let max_steps = protocol.max_steps(env_name)?;
+            for trial in trials.clone() {
+                let [layout_id, style_id] = registry.scene_for_trial(trial);
+                let seed = protocol.episode_seed(trial);
+                let spec = KitchenSpec {
+                    env_name: env_name.to_string(),
+                    robocasa_version: self.install.version.clone(),
+                    robot: robot.clone(),
+                    scene: KitchenScene::Kitchen { layout_id, style_id },
+                    seed,
+                    obj_instance_split: settings.obj_instance_split.clone(),
+                    generative_textures: settings.generative_textures,
+                    randomize_cameras: settings.randomize_cameras,
+                    render_size: protocol.render_size,
+                    cameras: protocol.cameras.clone(),
+                    depth_cameras: settings.depth_cameras.iter().filter(|c| protocol.cameras.contains(c)).cloned().collect(),
+                    fixture_id: if self.series == "1.0" { task.v1_fixture.clone() } else { None },
+                };
+                plan.push(EpisodePlan {
+                    suite: "robocasa".into(),
+                    env: EnvSpec {
+                        benchmark: "robocasa".into(),
+                        task_index,
+                        render_size: protocol.render_size,
+                        cameras: protocol.cameras.clone(),
+                        hard_reset: false,
+                        fast_render: false,
+                        init_states_file: None,
+                    },
+                    init_state_index: trial,
+                    seed,
+                    max_steps,
+                    fixtures: Vec::new(),
+                    kitchen: Some(KitchenTrial { task: task.name.clone(), spec }),
+                });
+            }
+        }
+        Ok(plan)
+    }
+}
+
+/// `--suite robocasa`: checks the tasks, then the install (and the task names it has), before
+/// any worker starts or any output is written.
+pub fn prepare_run(tasks: &str) -> Result<RoboCasaRun> {
     let registry = Registry::load();
     let picked = registry.select(tasks)?;
     let install = check_install(python(&geopredict_envs::pyenv::project_root()).as_deref())?;
-    bail!(
-        "RoboCasa {} is installed ({}), but the orchestrator does not run RoboCasa trials yet (its env worker exists, the episode loop does not send it trials), so the {} task(s) cannot run; only LIBERO suites run today",
-        install.version,
-        install.package_dir.display(),
-        picked.len()
-    )
+    let series = series(&install.version)?.to_string();
+    let tasks = picked.iter().map(|p| registry.task.iter().position(|t| t == *p).expect("picked from the registry")).collect();
+    Ok(RoboCasaRun { install, series, tasks })
 }
 
 #[cfg(test)]
@@ -339,6 +508,64 @@ mod tests {
         let bad: BTreeMap<String, (usize, usize)> = [("task0".to_string(), (1, 2))].into();
         let err = format!("{:#}", paper_layout("ours", &bad).unwrap_err());
         assert!(err.contains("a RoboCasa record names task \"task0\"") && err.contains("unknown RoboCasa task"), "{err}");
+    }
+
+    fn run_of(version: &str, tasks: &str) -> RoboCasaRun {
+        let reg = Registry::load();
+        let tasks = reg.select(tasks).unwrap().iter().map(|p| reg.task.iter().position(|t| t == *p).unwrap()).collect();
+        let install = Install { python: "/env/bin/python".into(), package_dir: "/env/robocasa".into(), version: version.into() };
+        RoboCasaRun { install, series: series(version).unwrap().into(), tasks }
+    }
+
+    #[test]
+    fn a_run_plans_every_trial_in_its_scene_under_the_installed_versions_task_names() {
+        let reg = Registry::load();
+        let run = run_of("0.2.0", "PnP CTC1, OpenSingleDoor");
+        let protocol = reg.protocol(&run.series);
+        let plan = run.plan(&protocol, 0..50).unwrap();
+        assert_eq!(plan.len(), 100);
+        for (i, e) in plan.iter().enumerate() {
+            let k = e.kitchen.as_ref().unwrap();
+            let trial = i % 50;
+            assert_eq!((e.suite.as_str(), e.env.benchmark.as_str(), e.init_state_index, e.seed), ("robocasa", "robocasa", trial, trial as u64));
+            let [l, st] = reg.scene_for_trial(trial);
+            assert_eq!(k.spec.scene, KitchenScene::Kitchen { layout_id: l, style_id: st });
+            assert_eq!((k.spec.robot.as_str(), k.spec.obj_instance_split.as_str(), k.spec.render_size), ("PandaMobile", "B", 224));
+            assert!(!k.spec.generative_textures && !k.spec.randomize_cameras && k.spec.fixture_id.is_none());
+            assert_eq!(k.spec.depth_cameras, ["robot0_agentview_left", "robot0_agentview_right"]);
+            assert_eq!(k.spec.cameras.len(), 3);
+        }
+        let names: Vec<(&str, &str, usize)> = [0, 50].iter().map(|&i| (plan[i].kitchen.as_ref().unwrap().task.as_str(), plan[i].kitchen.as_ref().unwrap().spec.env_name.as_str(), plan[i].max_steps)).collect();
+        assert_eq!(names, [("PnPCounterToCab", "PnPCounterToCab", 500), ("OpenSingleDoor", "OpenSingleDoor", 500)]);
+        // The same trial is the same kitchen and seed for every task.
+        assert_eq!((plan[7].seed, &plan[7].kitchen.as_ref().unwrap().spec.scene), (plan[57].seed, &plan[57].kitchen.as_ref().unwrap().spec.scene));
+
+        // Only RoboCasa365 installed: its tasks and horizons stand in, the door task keeps a
+        // single door, the robot is PandaOmron; records keep the paper's names.
+        let v1 = run_of("1.0.1", "PnP CTC1, OpenSingleDoor");
+        let p1 = reg.protocol(&v1.series);
+        let plan1 = v1.plan(&p1, 40..42).unwrap();
+        let k: Vec<&KitchenTrial> = plan1.iter().map(|e| e.kitchen.as_ref().unwrap()).collect();
+        assert_eq!((k[0].task.as_str(), k[0].spec.env_name.as_str(), plan1[0].max_steps), ("PnPCounterToCab", "PickPlaceCounterToCabinet", 500));
+        assert_eq!((k[2].task.as_str(), k[2].spec.env_name.as_str(), plan1[2].max_steps), ("OpenSingleDoor", "OpenCabinet", 700));
+        assert_eq!(k[2].spec.fixture_id.as_deref(), Some("CABINET_SINGLE_DOOR"));
+        assert_eq!((k[0].spec.robot.as_str(), k[0].spec.robocasa_version.as_str(), plan1[0].init_state_index), ("PandaOmron", "1.0.1", 40));
+        assert_eq!(k[0].spec.scene, KitchenScene::Kitchen { layout_id: 1, style_id: 1 }, "trial 40: scene 40 mod 5");
+
+        // Both protocols are the registry's, hashed with it, and differ by version; a step
+        // limit override reaches every trial.
+        assert_ne!(protocol.hash(), p1.hash());
+        assert_eq!((protocol.name.as_str(), protocol.replan_steps, protocol.default_trials, protocol.wait_steps), (PROTOCOL_NAME, 5, 50, 0));
+        let mut unregistered = protocol.clone();
+        unregistered.task_registry = None;
+        assert_ne!(protocol.hash(), unregistered.hash(), "the registry's text is part of the hash");
+        let mut short = protocol.clone();
+        short.max_steps.values_mut().for_each(|v| *v = 12);
+        assert!(run.plan(&short, 0..2).unwrap().iter().all(|e| e.max_steps == 12));
+        assert_eq!(protocol.policy_cameras.len(), 3);
+        let err = series("2.1").unwrap_err().to_string();
+        assert!(err.contains("neither 0.x") && err.contains("README.md"), "{err}");
+        assert!(series("unknown").is_err());
     }
 
     #[test]

@@ -12,7 +12,7 @@ use geopredict_policy::{Pi0Policy, Policy, ZeroPolicy};
 use crate::cli::RunSpec;
 use crate::openpi_ws::client::RemotePolicy;
 use crate::dataset::{DatasetInfo, DatasetWriter};
-use crate::orchestrator::{plan_episodes, Actor, Orchestrator};
+use crate::orchestrator::{plan_episodes, Actor, EpisodePlan, Orchestrator};
 use crate::recording::{Recorder, RecordingConfig};
 use crate::records::{read_records, RunDir, RunInfo};
 use crate::summary::{summarize, Summary};
@@ -156,11 +156,26 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
         shard: None,
         merged_from: Vec::new(),
         missing_shards: Vec::new(),
+        robocasa: spec.robocasa.as_ref().map(|r| r.stamp()),
     })
 }
 
+/// The run's episodes, before sharding: LIBERO's suites × tasks × init states, or RoboCasa's
+/// tasks × trials.
+pub fn plan(spec: &RunSpec) -> Result<Vec<EpisodePlan>> {
+    let trials = spec.first_trial..spec.first_trial + spec.trials;
+    match &spec.robocasa {
+        Some(r) => r.plan(&spec.protocol, trials),
+        None => plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), trials, spec.init_states.as_ref()),
+    }
+}
+
 pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
-    let mut plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), spec.first_trial..spec.first_trial + spec.trials, spec.init_states.as_ref())?;
+    evaluate_plan(spec, plan(spec)?, interrupted, show_progress)
+}
+
+/// [`evaluate`] of a given plan (what [`plan`] makes of `spec`, or a part of it).
+pub fn evaluate_plan(spec: &RunSpec, mut plan: Vec<EpisodePlan>, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
     let shard = match spec.shard {
         Some(s) => {
             let (part, info) = crate::shard::select(plan, s, spec.protocol.wait_steps as usize)?;
@@ -202,7 +217,10 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
     } else {
         None
     };
-    let python = pyenv::ensure(spec.stack).context("preparing the Python environment")?;
+    let python = match &spec.robocasa {
+        Some(r) => r.install.python_env()?,
+        None => pyenv::ensure(spec.stack).context("preparing the Python environment")?,
+    };
     let recording = RecordingConfig {
         rerun: spec.rerun,
         video: spec.video,

@@ -43,8 +43,13 @@ pub struct WorkerPool {
 
 impl WorkerPool {
     /// Starts `count` workers of this same binary.
+    /// Workers run this executable's `worker` command, or `$GEOPREDICT_WORKER_EXE`'s (a program
+    /// that embeds the harness as a library, a test, names the geopredict-eval binary there).
     pub fn spawn(count: usize, python: &PythonEnv, log_dir: &Path) -> Result<Self> {
-        let exe = std::env::current_exe().context("locating the geopredict-eval binary")?;
+        let exe = match std::env::var_os("GEOPREDICT_WORKER_EXE") {
+            Some(exe) if !exe.is_empty() => std::path::PathBuf::from(exe),
+            _ => std::env::current_exe().context("locating the geopredict-eval binary")?,
+        };
         Self::spawn_exe(&exe, count, python, log_dir)
     }
 
