@@ -4,17 +4,29 @@
 # the held-out init states, and writes results/ablation/table.md (success with Wilson 95 %
 # intervals beside the paper's RoboCasa numbers). Every step resumes when rerun.
 #
-#   scripts/ablation.sh DATA [TASKS] [FIRST_TRIAL] [TRIALS]
-#   scripts/ablation.sh results/datasets/libero-object-t0-256 0 40 10
+#   scripts/ablation.sh [--tasks T] [--first-trial N] [--trials N] DATA...
+#   scripts/ablation.sh results/datasets/libero-object-t0-256 results/datasets/libero-object-t0-256-seed8 \
+#       results/datasets/libero-object-t0-256-seed9     # the shipped default's data (three seeds)
 #
-# Cost here (2-core CPU): ~75 min of training per column at the small config's 2000 steps,
-# ~10 min of evaluation per column for 10 episodes.
+# Cost here (2-core CPU): ~85 min of training per column at the small config's 2000 steps on
+# the three-seed data, ~10 min of evaluation per column for 10 episodes; `pi0` first, `full`
+# last. Each column's training resumes from its last save when rerun.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-data=${1:?usage: scripts/ablation.sh DATA [TASKS] [FIRST_TRIAL] [TRIALS]}
-tasks=${2:-0}
-first=${3:-40}
-trials=${4:-10}
+tasks=0
+first=40
+trials=10
+data=()
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --tasks) tasks=$2; shift 2 ;;
+        --first-trial) first=$2; shift 2 ;;
+        --trials) trials=$2; shift 2 ;;
+        -*) echo "scripts/ablation.sh: unknown option $1 (--tasks, --first-trial, --trials)" >&2; exit 2 ;;
+        *) data+=("$1"); shift ;;
+    esac
+done
+[ ${#data[@]} -gt 0 ] || { echo "usage: scripts/ablation.sh [--tasks T] [--first-trial N] [--trials N] DATA..." >&2; exit 2; }
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/geopredict-eval/target}"
 # This checkout, for the binary (clones sharing the target dir share its compiled-in paths).
 export GEOPREDICT_ROOT="$PWD"
@@ -23,7 +35,7 @@ bin="$CARGO_TARGET_DIR/release/geopredict-eval"
 out=results/ablation
 mkdir -p "$out"
 for column in pi0 history future depth_only tracks_depth full; do
-    "$bin" train --config "tasks/train/ablation/$column.toml" --data "$data" --out "$out/$column/checkpoint"
+    "$bin" train --config "tasks/train/ablation/$column.toml" --data "${data[@]}" --out "$out/$column/checkpoint"
     policy=geopredict
     [ "$column" = pi0 ] && policy=pi0
     "$bin" --suite libero-object --tasks "$tasks" --first-trial "$first" --trials "$trials" --rerun off \
