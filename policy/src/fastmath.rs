@@ -55,18 +55,27 @@ fn gelu_one(x: f32) -> f32 {
     x / (1.0 + exp(-2.0 * u))
 }
 
-/// `simd!(kernel(args))` runs `kernel` compiled for AVX2 when the CPU has it (8 lanes instead
-/// of SSE2's 4), else as built. Kernels are `#[inline(always)]`, so each call site gets its own
-/// AVX2 copy.
+/// `simd!(kernel(args))` runs `kernel` compiled for AVX2 (8 lanes instead of SSE2's 4), with
+/// FMA where the CPU has both, else as built. Kernels are `#[inline(always)]`, so each call site
+/// gets its own copy. Only explicit `mul_add` becomes a fused multiply-add (Rust never contracts
+/// `a * b + c`), and `mul_add` rounds once on every CPU (without FMA hardware it is a libm call):
+/// results do not depend on the machine, only speed does.
 macro_rules! simd {
     ($kernel:ident($($arg:expr),* $(,)?)) => {{
         #[cfg(target_arch = "x86_64")]
         {
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn avx2_fma<A, R>(f: impl FnOnce(A) -> R, a: A) -> R {
+                f(a)
+            }
             #[target_feature(enable = "avx2")]
             unsafe fn avx2<A, R>(f: impl FnOnce(A) -> R, a: A) -> R {
                 f(a)
             }
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                unsafe { avx2_fma(#[inline(always)] |()| $kernel($($arg),*), ()) }
+            } else if std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: the CPU supports AVX2, checked just above.
                 unsafe { avx2(#[inline(always)] |()| $kernel($($arg),*), ()) }
             } else {
@@ -236,7 +245,7 @@ fn attend_row(hg: usize, d: usize, lk: usize, q: &[f32], kt: &[f32], vt: &[f32],
             for (&qv, kr) in qh.iter().zip(kt_g.chunks_exact(lk)) {
                 let kr: &[f32; BLOCK] = kr[j0..j0 + BLOCK].try_into().unwrap();
                 for t in 0..BLOCK {
-                    acc[t] += qv * kr[t];
+                    acc[t] = qv.mul_add(kr[t], acc[t]);
                 }
             }
             logits[j0..j0 + BLOCK].copy_from_slice(&acc);
@@ -244,7 +253,7 @@ fn attend_row(hg: usize, d: usize, lk: usize, q: &[f32], kt: &[f32], vt: &[f32],
         for (j, l) in logits.iter_mut().enumerate().skip(full) {
             *l = 0.0;
             for (&qv, kr) in qh.iter().zip(kt_g.chunks_exact(lk)) {
-                *l += qv * kr[j];
+                *l = qv.mul_add(kr[j], *l);
             }
         }
         if let Some(bias) = bias {
@@ -257,10 +266,10 @@ fn attend_row(hg: usize, d: usize, lk: usize, q: &[f32], kt: &[f32], vt: &[f32],
             let mut acc = [0f32; BLOCK];
             for (p, v) in probs[..full].chunks_exact(BLOCK).zip(vr[..full].chunks_exact(BLOCK)) {
                 for t in 0..BLOCK {
-                    acc[t] += p[t] * v[t];
+                    acc[t] = p[t].mul_add(v[t], acc[t]);
                 }
             }
-            let tail: f32 = probs[full..].iter().zip(&vr[full..]).map(|(p, v)| p * v).sum();
+            let tail = probs[full..].iter().zip(&vr[full..]).fold(0f32, |s, (p, v)| p.mul_add(*v, s));
             *o = acc.iter().sum::<f32>() + tail;
         }
     }

@@ -238,11 +238,10 @@ mod tests {
     }
 
     /// Against candle's tensor ops in f64 (the exact answer up to f64 rounding), the fused f32
-    /// kernel is within 1.5x of candle's f32 path (its GEMMs), at the head dims the models use
-    /// (16, 32) and with long key rows. Measured: equal at 33 and 97 keys, 1.33x at 300 keys,
-    /// where its dot products round twice per term and the GEMMs' fused multiply-adds once
-    /// (`mul_add` with FMA enabled makes them equal, but moves the shipped checkpoint's
-    /// closed-loop rollouts, which were trained and measured without it).
+    /// kernel is at least as accurate as candle's f32 path (its GEMMs), at the head dims the
+    /// models use (16, 32) and with long key rows: its dot products and value sums are fused
+    /// multiply-adds, one rounding per term as in the GEMMs (with two, 1.33x candle's error at
+    /// 300 keys).
     #[test]
     fn fused_attention_is_as_accurate_as_candles_ops() {
         let dev = Device::Cpu;
@@ -259,7 +258,7 @@ mod tests {
             let fused = err64(&attention(&q, &k, &v, Some(&bias)).unwrap(), &exact);
             let candle = err64(&attention_tensors(&q, &k, &v, Some(&bias)).unwrap(), &exact);
             println!("attention d={d} lk={lk}: fused {fused:.3e}, candle {candle:.3e}");
-            assert!(fused <= candle * 1.5 + 1e-8, "d={d} lk={lk}: fused {fused:e} vs candle {candle:e}");
+            assert!(fused <= candle * 1.05 + 1e-8, "d={d} lk={lk}: fused {fused:e} vs candle {candle:e}");
         }
     }
 
