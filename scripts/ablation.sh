@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Paper Table 3 at small scale: trains each column's config (tasks/train/ablation/*.toml, the
-# same data, seed and budget as tasks/train/small.toml) on a recorded dataset, evaluates each on
+# same data, seed and budget as tasks/train/small.toml, which is the full model's column) on a recorded dataset, evaluates each on
 # the held-out init states, and writes results/ablation/table.md (success with Wilson 95 %
 # intervals beside the paper's RoboCasa numbers). Every step resumes when rerun.
 #
@@ -35,7 +35,11 @@ bin="$CARGO_TARGET_DIR/release/geopredict-eval"
 out=results/ablation
 mkdir -p "$out"
 for column in pi0 history future depth_only tracks_depth full; do
-    "$bin" train --config "tasks/train/ablation/$column.toml" --data "${data[@]}" --out "$out/$column/checkpoint"
+    # The full model (G^total) is the small config itself, the default checkpoint's recipe: a copy
+    # of that run's folder into $out/full/checkpoint is taken as finished, not trained again.
+    config="tasks/train/ablation/$column.toml"
+    [ "$column" = full ] && config=tasks/train/small.toml
+    "$bin" train --config "$config" --data "${data[@]}" --out "$out/$column/checkpoint"
     policy=geopredict
     [ "$column" = pi0 ] && policy=pi0
     "$bin" --suite libero-object --tasks "$tasks" --first-trial "$first" --trials "$trials" --rerun off \

@@ -768,7 +768,9 @@ mod tests {
             ("full", Some((true, true, DepthSource::Total))),
         ];
         for (name, want) in columns {
-            let cfg = TrainConfig::load(&tasks_train(&format!("ablation/{name}.toml"))).unwrap();
+            // The full model is the small config itself: the default's recipe is Table 3's last column.
+            let file = if name == "full" { "small.toml".to_string() } else { format!("ablation/{name}.toml") };
+            let cfg = TrainConfig::load(&tasks_train(&file)).unwrap();
             // The same budget and data as the small config; only the model differs.
             assert_eq!((cfg.steps, cfg.batch_size, cfg.seed, &cfg.data.init_states, cfg.optim), (small.steps, small.batch_size, small.seed, &small.data.init_states, small.optim), "{name}");
             let m: Config = serde_json::from_value(cfg.model_json(300).unwrap()).unwrap();
