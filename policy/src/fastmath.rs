@@ -47,12 +47,18 @@ pub fn exp(x: f32) -> f32 {
 }
 
 /// GELU, tanh approximation: `0.5 x (1 + tanh(u)) = x / (1 + e^(-2u))`,
-/// `u = sqrt(2/pi) (x + 0.044715 x^3)`.
+/// `u = sqrt(2/pi) x (1 + 0.044715 x^2)`. Written as `x - x s` for x >= 0 and `x s` below, with
+/// `s = a / (1 + a)`, `a = e^(-2|u|) <= 1`: the correction `x s` is small where `x` is large, so
+/// its rounding stays small, and the result rounds once more, where `x / (1 + a)` rounds `1 + a`
+/// to 1 ulp of 1 and divides (max error on N(0, 4) inputs: 2.4e-7, against candle's libm `tanhf`
+/// path 4.3e-7 and `x / (1 + a)` 5.2e-7).
 #[inline(always)]
 fn gelu_one(x: f32) -> f32 {
     const K: f32 = 0.797_884_6; // sqrt(2 / pi)
-    let u = K * (x + 0.044_715 * x * x * x);
-    x / (1.0 + exp(-2.0 * u))
+    let u = K * x * 0.044_715f32.mul_add(x * x, 1.0);
+    let a = exp(-2.0 * u.abs());
+    let s = a / (1.0 + a);
+    if x >= 0.0 { x - x * s } else { x * s }
 }
 
 /// `simd!(kernel(args))` runs `kernel` compiled for AVX2 (8 lanes instead of SSE2's 4), with

@@ -268,12 +268,14 @@ mod tests {
         let x64 = x.to_dtype(DType::F64).unwrap();
         let exact = x64.gelu().unwrap();
         let (fused, candle) = (err64(&crate::fastmath::gelu_tanh(&x).unwrap(), &exact), err64(&x.gelu().unwrap(), &exact));
-        assert!(fused <= candle * 1.25 + 1e-8, "gelu: fused {fused:e} vs candle {candle:e}");
+        println!("gelu: fused {fused:.3e}, candle {candle:.3e}");
+        assert!(fused <= candle + 1e-9, "gelu: fused {fused:e} vs candle {candle:e}");
         let logits = (x * 5.0).unwrap();
         let exact = candle_nn::ops::softmax_last_dim(&logits.to_dtype(DType::F64).unwrap()).unwrap();
         let fused = err64(&crate::fastmath::softmax_last_dim(&logits).unwrap(), &exact);
         let candle = err64(&candle_nn::ops::softmax_last_dim(&logits).unwrap(), &exact);
-        assert!(fused <= candle * 1.25 + 1e-9, "softmax: fused {fused:e} vs candle {candle:e}");
+        println!("softmax: fused {fused:.3e}, candle {candle:.3e}");
+        assert!(fused <= candle + 1e-9, "softmax: fused {fused:e} vs candle {candle:e}");
     }
 
     #[test]
