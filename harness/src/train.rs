@@ -187,6 +187,14 @@ impl TrainConfig {
         if lm.get("vocab_size").and_then(|v| v.as_u64()).unwrap_or(0) == 0 {
             lm.insert("vocab_size".into(), vocab_size.into());
         }
+        // The checkpoint names the time embedding's arithmetic it is trained with, so that a
+        // later change of the default does not change what it evaluates.
+        let root = json.as_object_mut().context("the model config is not a table")?;
+        let posemb = root.entry("time_posemb").or_insert_with(|| serde_json::json!({}));
+        let posemb = posemb.as_object_mut().context("the model config's time_posemb is not a table")?;
+        if !posemb.contains_key("periods") {
+            posemb.insert("periods".into(), serde_json::to_value(geopredict_policy::config::PeriodArithmetic::default())?);
+        }
         Ok(json)
     }
 }
@@ -758,6 +766,8 @@ mod tests {
         let m: Config = serde_json::from_value(small.model_json(300).unwrap()).unwrap();
         m.validate().unwrap();
         assert_eq!(m.paligemma_lm.vocab_size, 300);
+        // What the checkpoint will say it was trained with: JAX's time-embedding arithmetic.
+        assert_eq!(small.model_json(300).unwrap()["time_posemb"]["periods"], "jax");
         // (history, future tracks, depth) per column; None: pi0.
         let columns = [
             ("pi0", None),

@@ -46,16 +46,31 @@ pub struct TimePosembConfig {
     pub min_period: f64,
     #[serde(default = "default_max_period")]
     pub max_period: f64,
-    /// Periods computed in f64 and rounded, as this harness's trainer did before it computed
-    /// them in float32 like JAX (894f8aa): the one checkpoint trained that way, the shipped
-    /// GeoPredict-small, sets it to evaluate exactly as it was trained.
+    /// The arithmetic of the periods: a checkpoint evaluates with the one it was trained with.
     #[serde(default)]
-    pub f64_periods: bool,
+    pub periods: PeriodArithmetic,
+}
+
+/// How `period = min * (max/min)^linspace(0, 1, n)` is rounded. One ulp of a frequency near
+/// 1570 rad per unit time moves `sin(t w)` by ~1e-4, so the variants differ visibly.
+#[derive(Debug, Clone, Copy, Default, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum PeriodArithmetic {
+    /// JAX on CPU (openpi's checkpoints, the golden sets): linspace as `i * (1/(n-1))` in
+    /// float32 (XLA turns linspace's division by the constant n-1 into that product), float32 pow.
+    #[default]
+    Jax,
+    /// `i / (n-1)` in float32, float32 pow: this harness from 894f8aa until the JAX form was
+    /// found; the three-seed GeoPredict-small default was trained with it.
+    F32Div,
+    /// `i * (1/(n-1))` in float32, the pow in f64: this harness before 894f8aa; the one-seed
+    /// GeoPredict-small was trained with it.
+    F64,
 }
 
 impl Default for TimePosembConfig {
     fn default() -> Self {
-        Self { min_period: default_min_period(), max_period: default_max_period(), f64_periods: false }
+        Self { min_period: default_min_period(), max_period: default_max_period(), periods: PeriodArithmetic::Jax }
     }
 }
 

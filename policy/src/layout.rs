@@ -339,7 +339,7 @@ fn foreign_config(json: &Value, layout: Layout, tensors: &BTreeMap<String, Tenso
     let steps_key = if layout == Layout::LerobotLegacy { "num_steps" } else { "num_inference_steps" };
     let num_denoising_steps = usize_of(json, steps_key)?.unwrap_or(10);
     let period = |k: &str, d: f64| json.get(k).and_then(Value::as_f64).unwrap_or(d);
-    let time_posemb = TimePosembConfig { min_period: period("min_period", 0.004), max_period: period("max_period", 4.0), f64_periods: false };
+    let time_posemb = TimePosembConfig { min_period: period("min_period", 0.004), max_period: period("max_period", 4.0), ..TimePosembConfig::default() };
     // lerobot feeds its cameras in `input_features` order; base checkpoints list none.
     let mut image_keys: Vec<String> = json
         .get("input_features")

@@ -11,7 +11,7 @@
 //!   and future track + spatial queries as blocks 2 and 3 of the prefix, and
 //!   [`Pi0::geo_loss`] adds L_track and L_depth. Without it the model is exactly pi0.
 
-use crate::config::{Config, TimePosembConfig};
+use crate::config::{Config, PeriodArithmetic, TimePosembConfig};
 use crate::gemma::{JointGemma, KvCache, Rope};
 use crate::geopredict::{total_loss, GeoHeads, GeoLayout, GeoLoss, GeoTargets};
 use crate::layers::Lin;
@@ -122,22 +122,24 @@ pub struct Pi0 {
     device: Device,
 }
 
-/// `[sin(2πt/period), cos(2πt/period)]`, period = min·(max/min)^linspace(0,1,dim/2), in float32
-/// with openpi's order of operations (`t * (1/period * 2 * π)`).
+/// `[sin(2πt/period), cos(2πt/period)]`, period = min·(max/min)^linspace(0,1,dim/2), rounded
+/// as `tp.periods` says (JAX's float32 by default), then openpi's `t * (1/period * 2 * π)`.
 pub fn posemb_sincos(t: &[f32], dim: usize, tp: &TimePosembConfig) -> Vec<f32> {
     let half = dim / 2;
-    // Every step in float32, as JAX computes it with x64 off: linspace's `i / (n - 1)`, then
-    // `min * (max / min) ** fraction`. One ulp of a frequency near 1570 rad/unit moves sin(t w)
-    // by ~1e-4; in f64 (the previous port) the golden suffix was off by 2.5e-5, now 3e-6.
     let div = (half.max(2) - 1) as f32;
+    let step = 1.0f32 / div;
     let (min_p, ratio) = (tp.min_period as f32, (tp.max_period / tp.min_period) as f32);
     let inv: Vec<f32> = (0..half)
         .map(|i| {
-            let period = if tp.f64_periods {
-                let frac = if i + 1 == half { 1.0 } else { (i as f32 * (1.0 / div)) as f64 };
-                (tp.min_period * (tp.max_period / tp.min_period).powf(frac)) as f32
-            } else {
-                min_p * ratio.powf(i as f32 / div)
+            // linspace's last element is `stop` itself in every variant.
+            let last = i + 1 == half;
+            let period = match tp.periods {
+                PeriodArithmetic::Jax => min_p * ratio.powf(if last { 1.0 } else { i as f32 * step }),
+                PeriodArithmetic::F32Div => min_p * ratio.powf(i as f32 / div),
+                PeriodArithmetic::F64 => {
+                    let frac = if last { 1.0 } else { (i as f32 * step) as f64 };
+                    (tp.min_period * (tp.max_period / tp.min_period).powf(frac)) as f32
+                }
             };
             1.0f32 / period * 2.0 * std::f32::consts::PI
         })
@@ -524,8 +526,32 @@ mod tests {
     }
 
     #[test]
-    fn f64_periods_give_the_old_trainers_time_embedding() {
-        let legacy = TimePosembConfig { f64_periods: true, ..TimePosembConfig::default() };
+    fn the_time_embedding_is_jaxs_at_a_width_whose_linspace_rounds_differently() {
+        // openpi's posemb_sincos in JAX 0.5.3 on CPU, dim 48, t = 0.999: (index, sin, cos) at
+        // the six of 24 frequencies where `i / 23` and JAX's `i * (1/23)` round apart.
+        let jax = [
+            (5, -0.7412375807762146f32, -0.6712427735328674f32),
+            (7, -0.07149679213762283, -0.9974408149719238),
+            (10, 0.6254284977912903, -0.7802814841270447),
+            (14, -0.9900296926498413, -0.1408587396144867),
+            (19, -0.875342071056366, 0.48350414633750916),
+            (20, -0.6608754992485046, -0.7504955530166626),
+        ];
+        let ours = posemb_sincos(&[0.999], 48, &TimePosembConfig::default());
+        let div = TimePosembConfig { periods: PeriodArithmetic::F32Div, ..TimePosembConfig::default() };
+        let old = posemb_sincos(&[0.999], 48, &div);
+        let mut old_err = 0f32;
+        for (i, s, c) in jax {
+            // XLA's sin/cos are within an ulp of the correctly rounded ones computed here.
+            assert!((ours[i] - s).abs() <= 1.2e-7 && (ours[24 + i] - c).abs() <= 1.2e-7, "{i}: {} {}", ours[i], ours[24 + i]);
+            old_err = old_err.max((old[i] - s).abs()).max((old[24 + i] - c).abs());
+        }
+        assert!(old_err > 1e-5, "i/(n-1) gives {old_err}: the case no longer tells the two apart");
+    }
+
+    #[test]
+    fn older_period_arithmetic_gives_the_old_trainers_time_embedding() {
+        let legacy = TimePosembConfig { periods: PeriodArithmetic::F64, ..TimePosembConfig::default() };
         let (t, dim) = (0.7f32, 64);
         let old = posemb_sincos(&[t], dim, &legacy);
         // The pre-894f8aa formula: fraction i * (1/31) in f32, the period in f64.
@@ -534,9 +560,18 @@ mod tests {
             let w = 1.0f32 / (4e-3 * 1000f64.powf(frac)) as f32 * 2.0 * std::f32::consts::PI;
             assert_eq!(old[i], ((t * w) as f64).sin() as f32, "{i}");
         }
-        // The float32 one differs from it only by the frequencies' rounding.
-        let new = posemb_sincos(&[t], dim, &TimePosembConfig::default());
-        let diff = new.iter().zip(&old).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        assert!(diff > 0.0 && diff < 1e-3, "{diff}");
+        // 894f8aa..now: i / 31 and a float32 pow.
+        let div = TimePosembConfig { periods: PeriodArithmetic::F32Div, ..TimePosembConfig::default() };
+        let f32_div = posemb_sincos(&[t], dim, &div);
+        for i in [0usize, 5, 17, 30, 31] {
+            let w = 1.0f32 / (4e-3f32 * 1000f32.powf(i as f32 / 31.0)) * 2.0 * std::f32::consts::PI;
+            assert_eq!(f32_div[i], ((t * w) as f64).sin() as f32, "{i}");
+        }
+        // They differ from JAX's only by the frequencies' rounding.
+        let jax = posemb_sincos(&[t], dim, &TimePosembConfig::default());
+        for other in [&old, &f32_div] {
+            let diff = jax.iter().zip(other.iter()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(diff > 0.0 && diff < 1e-3, "{diff}");
+        }
     }
 }

@@ -1,7 +1,8 @@
 //! The golden check of issue 3: every output of the original JAX pi0 on the tiny config is
 //! reproduced within 1e-4 absolute; and, since the time embedding is computed in float32 as
 //! JAX does, within 2e-6 of each output's scale; the same model in f64 is as close, so what
-//! is left is float32 rounding on both sides.
+//! is left is float32 rounding on both sides. The JAX sets under tests/golden (made here by
+//! envs/python/tools/golden_jax.py from openpi's own JAX pi0) check other dims the same way.
 
 use std::path::PathBuf;
 
@@ -64,9 +65,58 @@ fn the_f64_model_is_as_close_to_jax_as_rounding_allows() {
     }
 }
 
-/// Golden-style cases of our own at dims no JAX set here covers: the second JAX set's SigLIP
-/// variant (width 32, depth 1, 2 heads of 16, patch 14), grouped-query attention with head
-/// dim 32, and GeoPredict-small's pi0 dims (48 px, patch 8, 2 layers of 128, 8-D actions);
+fn jax_sets() -> [PathBuf; 2] {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/golden");
+    [root.join("pi0_mu14"), root.join("pi0_mixed")]
+}
+
+/// openpi's JAX pi0 at other dims (tests/golden/*/config.json): `pi0_mu14` is SigLIP mu/14
+/// (width 32, depth 1, 2 heads of 16) on the shared set's inputs; `pi0_mixed` is mu/14 at
+/// 112 px, an LM of width 96 and an expert of width 48 (4 heads of 32, 2 KV heads), 8-D
+/// actions over 10 steps, a 24-token prompt with no padding beside a BOS-only one, the base
+/// camera of one example and a wrist camera of the other masked, loss times 0.05 and 0.999.
+#[test]
+fn jax_sets_at_other_dims_match_within_1e4_and_4e6_relative() {
+    for dir in jax_sets() {
+        let report = geopredict_policy::golden::run(&dir).unwrap();
+        let f64_report = geopredict_policy::golden::run_as(&dir, candle_core::DType::F64).unwrap();
+        println!("{}:\n{report}", dir.display());
+        for name in OUTPUTS {
+            let line = report.lines.iter().find(|l| l.name == name).unwrap_or_else(|| panic!("{name} not checked"));
+            assert!(line.max_abs_err <= 1e-4, "{}: {name}: max_abs_err {}", dir.display(), line.max_abs_err);
+            // Our own rounding here reaches 2.1e-6 of prefix_out's scale (f32 vs f64).
+            assert!(line.rel_err() < 4e-6, "{}: {name}: relative error {}", dir.display(), line.rel_err());
+            let f64_line = f64_report.lines.iter().find(|l| l.name == name).unwrap();
+            assert!(f64_line.rel_err() < 4e-6, "{}: {name}: f64 relative error {}", dir.display(), f64_line.rel_err());
+        }
+        assert!(report.all_within(), "{report}");
+    }
+}
+
+/// With the time embedding's periods rounded as this port did before it followed XLA's
+/// linspace (`i / (n-1)` instead of `i * (1/(n-1))`), the 48-wide expert's embedding is off
+/// by up to 6e-5 at t = 0.999 and the loss by more than the golden tolerance: the JAX
+/// arithmetic is what the mixed set needs, and the set tells the two apart.
+#[test]
+fn the_mixed_jax_set_needs_jaxs_linspace_rounding() {
+    let src = &jax_sets()[1];
+    let tmp = tempfile::tempdir().unwrap();
+    for f in ["pi0_tiny.safetensors", "pi0_tiny_io.safetensors"] {
+        std::os::unix::fs::symlink(src.join(f), tmp.path().join(f)).unwrap();
+    }
+    let mut config: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(src.join("config.json")).unwrap()).unwrap();
+    config["time_posemb"]["periods"] = "f32-div".into();
+    std::fs::write(tmp.path().join("config.json"), config.to_string()).unwrap();
+    let report = geopredict_policy::golden::run(tmp.path()).unwrap();
+    println!("{report}");
+    let loss = report.get("loss_elementwise").unwrap();
+    assert!(loss > 1e-4, "with i/(n-1) periods loss_elementwise is {loss}");
+    assert!(report.get("suffix_embs_t1").unwrap() > 1e-5);
+}
+
+/// Golden-style cases of our own, with the model in f64 as the reference (any dims, no JAX
+/// needed): SigLIP mu/14 (width 32, depth 1, 2 heads of 16, patch 14), grouped-query
+/// attention with head dim 32 at 64 px, and GeoPredict-small's pi0 dims (48 px, patch 8, 2 layers of 128, 8-D actions);
 /// each with a masked camera and a padded prompt. The reference is the same model in f64, so
 /// this bounds our float32 rounding at each: within the golden tolerance and as small,
 /// relative to each output's scale, as on the golden set.
