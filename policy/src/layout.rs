@@ -555,6 +555,9 @@ pub fn inspect(dir: &Path) -> Result<(Vec<String>, bool)> {
         cfg.num_denoising_steps,
         cfg.image_keys.join(", ")
     ));
+    let tp = &cfg.time_posemb;
+    let rounding = serde_json::to_value(tp.periods).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
+    lines.push(format!("time embedding: periods {} to {}, rounded as {rounding}", tp.min_period, tp.max_period));
     if let Some(g) = &cfg.geopredict {
         lines.push(format!("geopredict: {} keypoints, history {}, {} spatial tokens", g.num_keypoints, g.history_len, g.num_spatial_tokens()));
     }

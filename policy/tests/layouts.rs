@@ -200,6 +200,8 @@ fn every_layout_loads_and_acts_as_the_same_weights_in_ours() {
         assert!(complete, "{name}: {lines:#?}");
         assert!(lines.iter().any(|l| l == &format!("layout: {}", layout_kind.name())), "{lines:#?}");
         assert!(lines.iter().any(|l| l.starts_with("norm stats: ")), "{name}: {lines:#?}");
+        // Published checkpoints were trained in JAX (or converted from it): JAX's rounding.
+        assert!(lines.iter().any(|l| l == "time embedding: periods 0.004 to 4, rounded as jax"), "{name}: {lines:#?}");
         let mut p = Pi0Policy::load(&dir).unwrap();
         assert_eq!(p.layout, layout_kind);
         assert_eq!(&actions(&mut p), expected, "{name}: actions differ from the same weights in our layout");
