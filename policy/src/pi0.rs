@@ -131,15 +131,12 @@ pub fn posemb_sincos(t: &[f32], dim: usize, tp: &TimePosembConfig) -> Vec<f32> {
     let (min_p, ratio) = (tp.min_period as f32, (tp.max_period / tp.min_period) as f32);
     let inv: Vec<f32> = (0..half)
         .map(|i| {
-            // linspace's last element is `stop` itself in every variant.
-            let last = i + 1 == half;
+            // XLA's linspace, whose last element is `stop` itself.
+            let frac = if i + 1 == half { 1.0 } else { i as f32 * step };
             let period = match tp.periods {
-                PeriodArithmetic::Jax => min_p * ratio.powf(if last { 1.0 } else { i as f32 * step }),
+                PeriodArithmetic::Jax => min_p * ratio.powf(frac),
                 PeriodArithmetic::F32Div => min_p * ratio.powf(i as f32 / div),
-                PeriodArithmetic::F64 => {
-                    let frac = if last { 1.0 } else { (i as f32 * step) as f64 };
-                    (tp.min_period * (tp.max_period / tp.min_period).powf(frac)) as f32
-                }
+                PeriodArithmetic::F64 => (tp.min_period * (tp.max_period / tp.min_period).powf(frac as f64)) as f32,
             };
             1.0f32 / period * 2.0 * std::f32::consts::PI
         })
