@@ -94,12 +94,17 @@ fn bad_remote_policy_settings_are_refused_with_what_to_do() {
 }
 
 #[test]
-fn the_ablation_script_refuses_an_unknown_column_before_building_or_recording() {
+fn the_ablation_script_refuses_an_unknown_column_or_seed_before_building_or_recording() {
     let script = geopredict_envs::pyenv::project_root().join("scripts/ablation.sh");
-    let out = std::process::Command::new("bash").arg(&script).args(["--columns", "pi0,depth"]).output().unwrap();
-    assert_eq!(out.status.code(), Some(2), "{out:?}");
-    let err = String::from_utf8(out.stderr).unwrap();
-    assert_eq!(err.trim_end().lines().count(), 1, "one line: {err:?}");
-    assert!(err.contains("unknown column depth (one of pi0,history,future,depth_only,tracks_depth,full)"), "{err}");
-    assert!(out.stdout.is_empty(), "nothing ran: {:?}", String::from_utf8_lossy(&out.stdout));
+    for (args, expected) in [
+        (["--columns", "pi0,depth"], "unknown column depth (one of pi0,history,future,depth_only,tracks_depth,full)"),
+        (["--seeds", "7,eight"], "--seeds takes comma-separated integers (got 7,eight)"),
+    ] {
+        let out = std::process::Command::new("bash").arg(&script).args(args).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "{out:?}");
+        let err = String::from_utf8(out.stderr).unwrap();
+        assert_eq!(err.trim_end().lines().count(), 1, "one line: {err:?}");
+        assert!(err.contains(expected), "{err}");
+        assert!(out.stdout.is_empty(), "nothing ran: {:?}", String::from_utf8_lossy(&out.stdout));
+    }
 }

@@ -172,3 +172,46 @@ fn trains_resumes_bit_for_bit_and_the_checkpoint_evaluates() {
     assert!(!out.status.success() && err.contains("not a valid training config") && err.lines().count() == 1, "{err}");
     assert!(!tmp.path().join("new").exists());
 }
+
+/// scripts/ablation.sh's table: each column pooled over its seeds and paired episode by episode
+/// with the full column, on records written here (three columns, two seeds, ten init states).
+#[test]
+fn the_ablation_table_pools_seeds_and_pairs_each_column_with_the_full_model() {
+    let tmp = tempfile::tempdir().unwrap();
+    let write = |column: &str, folder: &str, seed: u64, successes: &[u64]| {
+        let dir = tmp.path().join(column).join(folder);
+        std::fs::create_dir_all(&dir).unwrap();
+        let lines: Vec<String> = (40..50)
+            .map(|i| format!(r#"{{"suite":"libero-object","task_index":0,"init_state_index":{i},"seed":{seed},"success":{}}}"#, successes.contains(&i)))
+            .collect();
+        std::fs::write(dir.join("episodes.jsonl"), lines.join("\n") + "\n").unwrap();
+    };
+    // full: 4 + 6 of 20; pi0: 1 + 1, both also full's; history: 5 + 6, 3 of them not full's.
+    write("full", "eval", 7, &[40, 43, 45, 47]);
+    write("full", "eval-seed8", 8, &[41, 43, 46, 47, 48, 49]);
+    write("pi0", "eval", 7, &[47]);
+    write("pi0", "eval-seed8", 8, &[43]);
+    write("history", "eval", 7, &[40, 41, 42, 43, 45]);
+    write("history", "eval-seed8", 8, &[40, 41, 43, 46, 47, 48]);
+    let env = geopredict_envs::pyenv::ensure(geopredict_envs::pyenv::Stack::Reference).unwrap();
+    let script = geopredict_envs::pyenv::project_root().join("envs/python/tools/ablation_table.py");
+    let out = std::process::Command::new(env.python()).arg(&script).arg(tmp.path()).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8(out.stdout).unwrap();
+    let row = |label: &str| table.lines().find(|l| l.starts_with(&format!("| {label} |"))).unwrap_or_else(|| panic!("{label}: {table}")).to_string();
+    // Wilson 95 % of 2/20 is 2.8-30.1 %; McNemar with 0 against 8 discordant pairs: p = 2/2^8.
+    assert_eq!(
+        row("pi0"),
+        "| pi0 | 1 / 10 (seed 7) | 2 / 20 (seeds 7-8) | 10.0 | 2.8-30.1 | 0 / 8, p = 0.0078 (20 episodes) | 42.3 | - |"
+    );
+    // history: 3 episodes only it succeeds at (41, 42 at seed 7; 40 at 8), 2 only full (47; 49): p = 1.
+    assert!(row("+ history track").contains("| 11 / 20 (seeds 7-8) | 55.0 | 34.2-74.2 | 3 / 2, p = 1 (20 episodes) |"), "{table}");
+    assert!(row("tracks + depth (G^total, refinement)").contains("| 4 / 10 (seed 7) | 10 / 20 (seeds 7-8) | 50.0 |"), "{table}");
+    assert!(row("+ future track").contains("not run"), "{table}");
+
+    // A seed's episodes twice (a run copied under two folders) is refused, not counted twice.
+    write("pi0", "eval-seed8-again", 8, &[43]);
+    let out = std::process::Command::new(env.python()).arg(&script).arg(tmp.path()).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("repeats episode") && err.trim_end().lines().count() == 1, "{err}");
+}
