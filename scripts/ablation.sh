@@ -109,6 +109,12 @@ for column in ${columns//,/ }; do
         # column links to it (a tracked symlink) instead of training or copying it.
         [ -e "$ckpt" ] || { mkdir -p "$out/full"; ln -s "../../../$shipped" "$ckpt"; }
     else
+        # A clone keeps only a column's train.json and losses.csv: a seed not yet measured there
+        # needs the weights, so the column is trained again (same config, data and seed).
+        if [ -f "$ckpt/train.json" ] && [ ! -f "$ckpt/model.safetensors" ]; then
+            echo "ablation: $column's weights are not here (git keeps only its train.json and losses.csv); training it again"
+            rm -f "$ckpt/train.json" "$ckpt/losses.csv"
+        fi
         "$bin" train --config "tasks/train/ablation/$column.toml" --data "${data[@]}" --out "$ckpt"
     fi
     policy=geopredict
