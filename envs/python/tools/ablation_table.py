@@ -43,7 +43,7 @@ def mcnemar_exact(b, c):
 
 
 def episodes(root, column):
-    """{(task, init state, seed): success} over the column's eval folders, and the seed that
+    """{(suite, task, init state, seed): success} over the column's eval folders, and the seed that
     eval/ ran with (None when the column has no eval/)."""
     out = {}
     protocol_seed = None
@@ -84,7 +84,8 @@ def main(root):
         seeds = sorted({seed for (_, _, _, seed) in eps})
         k, n = sum(eps.values()), len(eps)
         lo, hi = wilson(k, n)
-        seed_text = f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else ",".join(map(str, seeds))
+        consecutive = len(seeds) > 1 and seeds == list(range(seeds[0], seeds[-1] + 1))
+        seed_text = f"{seeds[0]}-{seeds[-1]}" if consecutive else ",".join(map(str, seeds))
         protocol = f"{sum(at_protocol)} / {len(at_protocol)} (seed {protocol_seed})" if at_protocol else "-"
         shared = sorted(set(eps) & set(full))
         if name == FULL:
@@ -103,7 +104,7 @@ def main(root):
             if t.get("final_losses"):
                 loss = f"{t['final_losses'][1]:.4f}"
         rows.append(
-            f"| {label} | {protocol} | {k} / {n} (seeds {seed_text}) | {pct(k / n)} | {pct(lo)}-{pct(hi)} | {paired} "
+            f"| {label} | {protocol} | {k} / {n} (seed{'s' if len(seeds) > 1 else ''} {seed_text}) | {pct(k / n)} | {pct(lo)}-{pct(hi)} | {paired} "
             f"| {paper} | {loss} |"
         )
     print("\n".join(rows))
