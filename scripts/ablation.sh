@@ -17,7 +17,7 @@
 # tell the columns apart. The protocol's own seed (openpi: 7) writes <column>/eval/, any other
 # <column>/eval-seed<S>/ (`--seed S`).
 #
-# Cost here (2-core CPU): ~40-45 min of training for a G^init depth column (~80 for G^total), ~25 for pi0 and
+# Cost here (2-core CPU): ~35-45 min of training for a depth column (G^init or G^total), ~25 for pi0 and
 # the track-only columns, at the small config's 2000 steps on the three-seed data; ~4-5 min of
 # evaluation per seed. The whole table does not fit one session, so `--columns` picks some, and
 # what a column leaves that is worth keeping is small and tracked by git (.gitignore):
