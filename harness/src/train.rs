@@ -707,7 +707,7 @@ fn write_model_card(out: &Path, cfg: &TrainConfig, r: &TrainRecord, m: &Config, 
          | parameters | {params:.2} M |\n\
          | cost | {gf:.2} GFLOP per action chunk ({steps} denoising steps) |\n\
          | data | {n_eps} episodes, {samples} samples, init states {init}, from {data} |\n\
-         | training | {step} steps of batch {bs} (seed {seed}), AdamW peak lr {lr:e}, warm-up {wu}, cosine to {end_lr:e} at {ds}, clip {clip} |\n\
+         | training | {step} steps of batch {bs} (seed {seed}), AdamW peak lr {lr:e}, warm-up {wu}, cosine to {end_lr:e} at {ds}, clip {clip}{ema} |\n\
          | wall time | {wall:.0} s ({sps:.1} samples/s, peak RSS {rss:.0} MB) on this harness's machine |\n\
          | final losses | {losses} (mean of the last 100 steps) |\n\
          | harness | {harness} |\n\n\
@@ -741,6 +741,7 @@ fn write_model_card(out: &Path, cfg: &TrainConfig, r: &TrainRecord, m: &Config, 
         end_lr = cfg.optim.schedule.end_lr,
         ds = cfg.optim.schedule.decay_steps,
         clip = cfg.optim.clip_grad_norm,
+        ema = cfg.optim.ema_decay.map_or(String::new(), |d| format!("; the weights are their moving average (EMA decay {d})")),
         wall = r.wall_s,
         sps = r.samples_per_s,
         rss = r.peak_rss_mb,
@@ -807,6 +808,14 @@ mod tests {
         let h10 = TrainConfig::load(&tasks_train("small-h10.toml")).unwrap();
         let m: Config = serde_json::from_value(h10.model_json(300).unwrap()).unwrap();
         assert_eq!((m.action_horizon, h10.data.depth_steps.clone(), h10.augment), (10, vec![0, 10], smooth.augment));
+        // EMA: small's recipe with only the moving average added; small itself has none, so its
+        // config hash (and the resumability of runs made before the field) is unchanged.
+        let ema = TrainConfig::load(&tasks_train("small-ema.toml")).unwrap();
+        assert_eq!(ema.optim.ema_decay, Some(0.99));
+        assert_eq!(small.optim.ema_decay, None);
+        assert!(!serde_json::to_string(&small.optim).unwrap().contains("ema"));
+        assert_eq!((ema.steps, ema.seed, &ema.data, ema.augment, ema.model_json(300).unwrap()), (small.steps, small.seed, &small.data, small.augment, small.model_json(300).unwrap()));
+        assert_eq!(geopredict_policy::train::trainer::OptimConfig { ema_decay: None, ..ema.optim }, small.optim);
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");

@@ -1,7 +1,8 @@
 //! The trainer on a tiny GeoPredict model and a fixed (seeded) batch: a few steps lower each
 //! of the three losses; stopping, saving and resuming gives bit for bit the weights of an
 //! uninterrupted run; a saved checkpoint loads as a policy that returns exactly the actions
-//! of the in-memory model.
+//! of the in-memory model; with `ema_decay` the checkpoint holds the moving average and a
+//! resumed run continues both the weights and the average bit for bit.
 
 mod common;
 
@@ -34,7 +35,7 @@ fn config_json() -> serde_json::Value {
 }
 
 fn optim() -> OptimConfig {
-    OptimConfig { adamw: AdamWConfig { weight_decay: 1e-4, ..Default::default() }, schedule: Schedule { warmup_steps: 2, peak_lr: 3e-3, decay_steps: 20, end_lr: 3e-4 }, clip_grad_norm: 1.0 }
+    OptimConfig { adamw: AdamWConfig { weight_decay: 1e-4, ..Default::default() }, schedule: Schedule { warmup_steps: 2, peak_lr: 3e-3, decay_steps: 20, end_lr: 3e-4 }, clip_grad_norm: 1.0, ema_decay: None }
 }
 
 /// A camera 1.2 m above the table plane (z = 0.9 m) looking straight down: depth 1.2 m.
@@ -181,6 +182,66 @@ fn a_saved_checkpoint_loads_as_a_policy_with_the_in_memory_actions() {
     let mut untrained = Pi0Policy { model, norm_stats: None, tokenizer: loaded.tokenizer.clone(), layout: loaded.layout, robot_action_dim: 7, predict_depth: false };
     assert_ne!(untrained.infer(std::slice::from_ref(&obs)).unwrap()[0].actions, want[0].actions);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn with_ema_the_checkpoint_holds_the_average_and_resuming_continues_both() {
+    let cfg: Config = serde_json::from_value(config_json()).unwrap();
+    let b = batch(&cfg);
+    let ema_optim = OptimConfig { ema_decay: Some(0.9), ..optim() };
+    let ema_trainer = || Trainer::new(Trainable::new(&cfg, Default::default(), 3, &Device::Cpu).unwrap(), ema_optim).unwrap();
+    let tensors = |w: Vec<(String, Tensor)>| w.into_iter().map(|(n, t)| (n, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect::<Vec<_>>();
+    // One step: the average is 0.9 · initial + 0.1 · stepped, and training itself is unchanged by it.
+    let mut plain = new_trainer(&cfg);
+    let initial = weights(&plain);
+    plain.train_step(&b).unwrap();
+    let mut straight = ema_trainer();
+    straight.train_step(&b).unwrap();
+    assert_eq!(weights(&straight), weights(&plain), "EMA must not change the trained weights");
+    let stepped = weights(&plain);
+    let avg = tensors(straight.eval_weights());
+    let mut moved = false;
+    for (((n, a), (_, w0)), (_, w1)) in avg.iter().zip(&initial).zip(&stepped) {
+        for ((x, y0), y1) in a.iter().zip(w0).zip(w1) {
+            let want = 0.9 * y0 + 0.1 * y1;
+            assert!((x - want).abs() <= 1e-6 * (1.0 + want.abs()), "{n}: {x} vs {want}");
+            moved |= x != y1;
+        }
+    }
+    assert!(moved, "the average must lag the weights");
+    // Four steps straight against two, save, resume, two: the same weights and average.
+    for _ in 0..3 {
+        straight.train_step(&b).unwrap();
+    }
+    let dir = tmp_dir("ema");
+    let mut first = ema_trainer();
+    for _ in 0..2 {
+        first.train_step(&b).unwrap();
+    }
+    first.save(&dir, &config_json()).unwrap();
+    let saved = tensors(first.eval_weights());
+    drop(first);
+    // model.safetensors is the average: what `--checkpoint` evaluates.
+    let file = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    for (n, want) in &saved {
+        assert!(&file[n].flatten_all().unwrap().to_vec1::<f32>().unwrap() == want, "{n}: the model file is not the average");
+    }
+    let mut resumed = Trainer::resume(&dir, &cfg, ema_optim, &Device::Cpu).unwrap();
+    for _ in 0..2 {
+        resumed.train_step(&b).unwrap();
+    }
+    assert!(weights(&resumed) == weights(&straight), "weights differ after resuming");
+    assert!(tensors(resumed.eval_weights()) == tensors(straight.eval_weights()), "the average differs after resuming");
+    // A checkpoint saved without EMA cannot be resumed as one (the raw weights are missing).
+    let no_ema = tmp_dir("no-ema");
+    plain.save(&no_ema, &config_json()).unwrap();
+    let err = Trainer::resume(&no_ema, &cfg, ema_optim, &Device::Cpu).err().expect("refused").to_string();
+    assert!(err.contains("without optim.ema_decay"), "{err}");
+    let bad = OptimConfig { ema_decay: Some(1.0), ..optim() };
+    let err = Trainer::new(Trainable::new(&cfg, Default::default(), 3, &Device::Cpu).unwrap(), bad).err().expect("decay 1 refused").to_string();
+    assert!(err.contains("[0, 1)"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&no_ema);
 }
 
 /// Paper Table 3's columns as configs: each builds, trains a step, and has exactly the

@@ -1,7 +1,9 @@
 //! One training step (masked L_total, global-norm clipping, AdamW at the scheduled rate) and
 //! the checkpoint it writes: `model.safetensors` + `config.json` load as any pi0/GeoPredict
 //! checkpoint; `train_state.safetensors` holds the optimiser's moments and step, so a resumed
-//! run continues exactly where the uninterrupted one would be.
+//! run continues exactly where the uninterrupted one would be. With `ema_decay` (openpi's
+//! `TrainConfig.ema_decay`) `model.safetensors` holds the exponential moving average of the
+//! weights, what openpi evaluates, and `train_state.safetensors` the raw weights as well.
 
 use super::adamw::{AdamW, AdamWConfig};
 use super::schedule::Schedule;
@@ -27,6 +29,11 @@ pub struct OptimConfig {
     /// Global gradient-norm clip (openpi: 1.0).
     #[serde(default = "default_clip")]
     pub clip_grad_norm: f64,
+    /// Decay of the weights' exponential moving average, updated after every step from the
+    /// initial weights (openpi: `ema = d · ema + (1 - d) · params`, its default 0.99); absent: none,
+    /// and the checkpoint holds the last step's weights.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ema_decay: Option<f64>,
 }
 
 fn default_clip() -> f64 {
@@ -91,6 +98,8 @@ pub struct Trainer {
     pub cfg: OptimConfig,
     names: Vec<String>,
     vars: Vec<Var>,
+    /// The moving average of `vars`, in their order (with `cfg.ema_decay`).
+    ema: Option<Vec<Tensor>>,
 }
 
 use crate::checkpoint::TRAIN_STATE_FILE as STATE_FILE;
@@ -100,7 +109,23 @@ impl Trainer {
     pub fn new(trainable: Trainable, cfg: OptimConfig) -> Result<Self> {
         let (names, vars): (Vec<String>, Vec<Var>) = trainable.named_vars().into_iter().unzip();
         let opt = AdamW::new(cfg.adamw, &vars)?;
-        Ok(Self { trainable, opt, cfg, names, vars })
+        if let Some(d) = cfg.ema_decay {
+            if !(0.0..1.0).contains(&d) {
+                return Err(candle_core::Error::Msg(format!("optim.ema_decay is {d}: it must be in [0, 1)")));
+            }
+        }
+        let ema = cfg.ema_decay.map(|_| vars.iter().map(|v| v.as_tensor().copy()).collect::<Result<Vec<_>>>()).transpose()?;
+        Ok(Self { trainable, opt, cfg, names, vars, ema })
+    }
+
+    /// The weights a checkpoint holds for evaluation, by name: the moving average with
+    /// `ema_decay`, else the current weights.
+    pub fn eval_weights(&self) -> Vec<(String, Tensor)> {
+        let tensors: Vec<Tensor> = match &self.ema {
+            Some(ema) => ema.clone(),
+            None => self.vars.iter().map(|v| v.as_tensor().clone()).collect(),
+        };
+        self.names.iter().cloned().zip(tensors).collect()
     }
 
     /// Updates done so far.
@@ -135,22 +160,31 @@ impl Trainer {
         let step = self.opt.step;
         let lr = self.cfg.schedule.lr(step);
         self.opt.update(&self.vars, &grads, lr)?;
+        if let (Some(ema), Some(d)) = (&mut self.ema, self.cfg.ema_decay) {
+            for (e, v) in ema.iter_mut().zip(&self.vars) {
+                *e = ((&*e * d)? + (v.as_tensor() * (1.0 - d))?)?;
+            }
+        }
         let s = |t: &Tensor| t.to_scalar::<f32>();
         Ok(StepReport { step, lr, action: s(&loss.action)?, track: s(&loss.track)?, depth: s(&loss.depth)?, total: s(&loss.total)?, grad_norm: norm as f32 })
     }
 
-    /// Writes `dir/model.safetensors`, `dir/config.json` and `dir/train_state.safetensors`;
+    /// Writes `dir/model.safetensors` ([`Trainer::eval_weights`]), `dir/config.json` and
+    /// `dir/train_state.safetensors` (moments, and with EMA the raw weights as `p.*`);
     /// each file goes through `*.tmp` + rename, and both tensor files carry the step so that
     /// a pair torn by a crash between the renames is refused on resume.
     pub fn save(&self, dir: &Path, config_json: &serde_json::Value) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let step = self.opt.step.to_string();
         let meta = HashMap::from([("step".to_string(), step)]);
-        let weights: Vec<(String, Tensor)> = self.names.iter().cloned().zip(self.vars.iter().map(|v| v.as_tensor().clone())).collect();
-        let mut state = Vec::with_capacity(2 * weights.len());
-        for (name, mo) in self.names.iter().zip(&self.opt.moments) {
+        let weights = self.eval_weights();
+        let mut state = Vec::with_capacity(3 * weights.len());
+        for ((name, mo), var) in self.names.iter().zip(&self.opt.moments).zip(&self.vars) {
             state.push((format!("m.{name}"), mo.m.clone()));
             state.push((format!("v.{name}"), mo.v.clone()));
+            if self.ema.is_some() {
+                state.push((format!("p.{name}"), var.as_tensor().clone()));
+            }
         }
         write_atomic(&dir.join(STATE_FILE), &state, &meta)?;
         write_atomic(&dir.join(MODEL_FILE), &weights, &meta)?;
@@ -181,10 +215,18 @@ impl Trainer {
             model_path.display()
         );
         let state = candle_core::safetensors::load(&state_path, dev).with_context(|| format!("reading {}", state_path.display()))?;
-        for (name, mo) in this.names.iter().zip(this.opt.moments.iter_mut()) {
+        // With EMA the model file holds the average (the Vars were loaded from it, so `new`
+        // started the average there) and the state the raw weights, which training continues from.
+        let ema_lacking = |k: &str| format!("{} lacks {k}: it was saved without optim.ema_decay; resume with the config it was trained with", state_path.display());
+        for (i, name) in this.names.iter().enumerate() {
             let get = |k: String| state.get(&k).cloned().with_context(|| format!("{} lacks {k}", state_path.display()));
-            mo.m = get(format!("m.{name}"))?;
-            mo.v = get(format!("v.{name}"))?;
+            this.opt.moments[i].m = get(format!("m.{name}"))?;
+            this.opt.moments[i].v = get(format!("v.{name}"))?;
+            if this.ema.is_some() {
+                let key = format!("p.{name}");
+                let raw = state.get(&key).with_context(|| ema_lacking(&key))?;
+                this.vars[i].set(raw)?;
+            }
         }
         this.opt.step = model_step;
         Ok(this)
