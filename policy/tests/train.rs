@@ -209,6 +209,8 @@ fn with_ema_the_checkpoint_holds_the_average_and_resuming_continues_both() {
         }
     }
     assert!(moved, "the average must lag the weights");
+    // The average records no graph: otherwise each step's would keep every earlier one alive.
+    assert!(straight.eval_weights().iter().all(|(_, t)| !t.track_op()), "the average tracks gradients");
     // Four steps straight against two, save, resume, two: the same weights and average.
     for _ in 0..3 {
         straight.train_step(&b).unwrap();

@@ -114,7 +114,7 @@ impl Trainer {
                 return Err(candle_core::Error::Msg(format!("optim.ema_decay is {d}: it must be in [0, 1)")));
             }
         }
-        let ema = cfg.ema_decay.map(|_| vars.iter().map(|v| v.as_tensor().copy()).collect::<Result<Vec<_>>>()).transpose()?;
+        let ema = cfg.ema_decay.map(|_| vars.iter().map(|v| Ok(v.as_tensor().copy()?.detach())).collect::<Result<Vec<_>>>()).transpose()?;
         Ok(Self { trainable, opt, cfg, names, vars, ema })
     }
 
@@ -162,7 +162,9 @@ impl Trainer {
         self.opt.update(&self.vars, &grads, lr)?;
         if let (Some(ema), Some(d)) = (&mut self.ema, self.cfg.ema_decay) {
             for (e, v) in ema.iter_mut().zip(&self.vars) {
-                *e = ((&*e * d)? + (v.as_tensor() * (1.0 - d))?)?;
+                // Detached: an op on a Var records its inputs, so each average would keep the
+                // previous one alive and memory would grow by the model's size every step.
+                *e = ((&*e * d)? + (v.as_tensor() * (1.0 - d))?)?.detach();
             }
         }
         let s = |t: &Tensor| t.to_scalar::<f32>();
