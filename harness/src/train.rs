@@ -816,6 +816,19 @@ mod tests {
         assert!(!serde_json::to_string(&small.optim).unwrap().contains("ema"));
         assert_eq!((ema.steps, ema.seed, &ema.data, ema.augment, ema.model_json(300).unwrap()), (small.steps, small.seed, &small.data, small.augment, small.model_json(300).unwrap()));
         assert_eq!(geopredict_policy::train::trainer::OptimConfig { ema_decay: None, ..ema.optim }, small.optim);
+        // Five seeds: small's recipe for 3400 steps, its cosine stretched to the end of the run.
+        let five = TrainConfig::load(&tasks_train("small-5seeds.toml")).unwrap();
+        assert_eq!((five.steps, five.optim.schedule.decay_steps), (3400, 3400));
+        let mut schedule = five.optim.schedule;
+        schedule.decay_steps = small.optim.schedule.decay_steps;
+        assert_eq!(geopredict_policy::train::trainer::OptimConfig { schedule, ..five.optim }, small.optim);
+        assert_eq!((five.seed, five.batch_size, &five.data, five.augment, five.model_json(300).unwrap()), (small.seed, small.batch_size, &small.data, small.augment, small.model_json(300).unwrap()));
+        // Other training seeds: small's recipe with only the seed changed.
+        for seed in [1, 2] {
+            let other = TrainConfig::load(&tasks_train(&format!("small-seed{seed}.toml"))).unwrap();
+            assert_eq!(other.seed, seed);
+            assert_eq!((other.steps, other.batch_size, &other.data, other.augment, other.optim, other.model_json(300).unwrap()), (small.steps, small.batch_size, &small.data, small.augment, small.optim, small.model_json(300).unwrap()));
+        }
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");
