@@ -829,6 +829,14 @@ mod tests {
             assert_eq!(other.seed, seed);
             assert_eq!((other.steps, other.batch_size, &other.data, other.augment, other.optim, other.model_json(300).unwrap()), (small.steps, small.batch_size, &small.data, small.augment, small.optim, small.model_json(300).unwrap()));
         }
+        // 64 px cameras at training seeds 0 and 1: small's recipe with only the image size (and seed) changed.
+        for (file, seed) in [("small-64px.toml", 0), ("small-64px-seed1.toml", 1)] {
+            let px = TrainConfig::load(&tasks_train(file)).unwrap();
+            let mut m = px.model_json(300).unwrap();
+            assert_eq!((px.seed, m["vision"]["image_size"].as_u64()), (seed, Some(64)), "{file}");
+            m["vision"]["image_size"] = small.model_json(300).unwrap()["vision"]["image_size"].clone();
+            assert_eq!((px.steps, px.batch_size, &px.data, px.augment, px.optim, m), (small.steps, small.batch_size, &small.data, small.augment, small.optim, small.model_json(300).unwrap()), "{file}");
+        }
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");
