@@ -837,6 +837,22 @@ mod tests {
             m["vision"]["image_size"] = small.model_json(300).unwrap()["vision"]["image_size"].clone();
             assert_eq!((px.steps, px.batch_size, &px.data, px.augment, px.optim, m), (small.steps, small.batch_size, &small.data, small.augment, small.optim, small.model_json(300).unwrap()), "{file}");
         }
+        // 192 wide at training seeds 0 and 1: every tower's width, MLP and heads changed (head_dim
+        // stays 32), nothing else.
+        for (file, seed) in [("small-w192.toml", 0), ("small-w192-seed1.toml", 1)] {
+            let wide = TrainConfig::load(&tasks_train(file)).unwrap();
+            let mut m = wide.model_json(300).unwrap();
+            let base = small.model_json(300).unwrap();
+            assert_eq!(wide.seed, seed, "{file}");
+            for tower in ["vision", "paligemma_lm", "action_expert"] {
+                let t = &m[tower];
+                assert_eq!((t["width"].as_u64(), t["mlp_dim"].as_u64(), t["num_heads"].as_u64()), (Some(192), Some(384), Some(6)), "{file} {tower}");
+                for key in ["width", "mlp_dim", "num_heads"] {
+                    m[tower][key] = base[tower][key].clone();
+                }
+            }
+            assert_eq!((wide.steps, wide.batch_size, &wide.data, wide.augment, wide.optim, m), (small.steps, small.batch_size, &small.data, small.augment, small.optim, base), "{file}");
+        }
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");
