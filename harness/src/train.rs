@@ -829,29 +829,25 @@ mod tests {
             assert_eq!(other.seed, seed);
             assert_eq!((other.steps, other.batch_size, &other.data, other.augment, other.optim, other.model_json(300).unwrap()), (small.steps, small.batch_size, &small.data, small.augment, small.optim, small.model_json(300).unwrap()));
         }
-        // 64 px cameras at training seeds 0 and 1: small's recipe with only the image size (and seed) changed.
-        for (file, seed) in [("small-64px.toml", 0), ("small-64px-seed1.toml", 1)] {
-            let px = TrainConfig::load(&tasks_train(file)).unwrap();
-            let mut m = px.model_json(300).unwrap();
-            assert_eq!((px.seed, m["vision"]["image_size"].as_u64()), (seed, Some(64)), "{file}");
-            m["vision"]["image_size"] = small.model_json(300).unwrap()["vision"]["image_size"].clone();
-            assert_eq!((px.steps, px.batch_size, &px.data, px.augment, px.optim, m), (small.steps, small.batch_size, &small.data, small.augment, small.optim, small.model_json(300).unwrap()), "{file}");
-        }
-        // 192 wide at training seeds 0 and 1: every tower's width, MLP and heads changed (head_dim
-        // stays 32), nothing else.
-        for (file, seed) in [("small-w192.toml", 0), ("small-w192-seed1.toml", 1)] {
-            let wide = TrainConfig::load(&tasks_train(file)).unwrap();
-            let mut m = wide.model_json(300).unwrap();
-            let base = small.model_json(300).unwrap();
-            assert_eq!(wide.seed, seed, "{file}");
-            for tower in ["vision", "paligemma_lm", "action_expert"] {
-                let t = &m[tower];
-                assert_eq!((t["width"].as_u64(), t["mlp_dim"].as_u64(), t["num_heads"].as_u64()), (Some(192), Some(384), Some(6)), "{file} {tower}");
-                for key in ["width", "mlp_dim", "num_heads"] {
+        // Single levers at training seeds 0 and 1: small's recipe with only these model keys (and
+        // the seed) changed. 64 px cameras; 192 wide in every tower (head_dim stays 32).
+        let wide: Vec<(&str, &str, u64)> = ["vision", "paligemma_lm", "action_expert"]
+            .into_iter()
+            .flat_map(|t| [(t, "width", 192), (t, "mlp_dim", 384), (t, "num_heads", 6)])
+            .collect();
+        let levers = [("small-64px", vec![("vision", "image_size", 64)]), ("small-w192", wide)];
+        let base = small.model_json(300).unwrap();
+        for (name, changed) in &levers {
+            for (file, seed) in [(format!("{name}.toml"), 0), (format!("{name}-seed1.toml"), 1)] {
+                let lever = TrainConfig::load(&tasks_train(&file)).unwrap();
+                let mut m = lever.model_json(300).unwrap();
+                assert_eq!(lever.seed, seed, "{file}");
+                for &(tower, key, value) in changed {
+                    assert_eq!(m[tower][key].as_u64(), Some(value), "{file} {tower}.{key}");
                     m[tower][key] = base[tower][key].clone();
                 }
+                assert_eq!((lever.steps, lever.batch_size, &lever.data, lever.augment, lever.optim, m), (small.steps, small.batch_size, &small.data, small.augment, small.optim, base.clone()), "{file}");
             }
-            assert_eq!((wide.steps, wide.batch_size, &wide.data, wide.augment, wide.optim, m), (small.steps, small.batch_size, &small.data, small.augment, small.optim, base), "{file}");
         }
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
