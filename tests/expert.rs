@@ -224,6 +224,20 @@ fn dagger_records_the_policys_steps_with_the_experts_labels_and_keeps_failures()
 }
 
 #[test]
+fn labeller_follows_the_state_the_policy_reached_not_its_own_clock() {
+    // Held still far from the can, a plan on its own clock times out into descend and labels
+    // "close" mid-air (38 of 160 labels before `Expert.label`); holding the can, a fresh
+    // labeller must label lift with the gripper closed, not "open and approach".
+    let out = python_tool("label_check.py", &["160"]);
+    let lines: Vec<Value> = String::from_utf8(out.stdout).unwrap().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let still = &lines.iter().find(|l| l.get("still").is_some()).expect("a still line")["still"];
+    assert_eq!(still["close_labels"], 0, "{still}");
+    assert_eq!(still["phases"], serde_json::json!(["approach"]), "{still}");
+    let grasped = &lines.iter().find(|l| l.get("grasped").is_some()).expect("a grasped line")["grasped"];
+    assert_eq!((grasped["driver_phase"].as_str(), grasped["phase"].as_str(), grasped["gripper"].as_f64()), (Some("lift"), Some("lift"), Some(1.0)), "{grasped}");
+}
+
+#[test]
 fn libero_hdf5_demonstrations_import_with_their_states_and_actions() {
     let tmp = tempfile::tempdir().unwrap();
     // Named as LIBERO names its files; the task is found from the file's bddl_file_name.

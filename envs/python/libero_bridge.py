@@ -163,11 +163,13 @@ class LiberoTaskEnv:
         self.obs = self.env.set_init_state(self.init_states[init_state_index])
         self.expert = None
 
-    def start_expert(self, seed, noise_std, randomize, gain=1.0, cone=False):
-        """Builds this episode's expert from the current (settled) state."""
+    def start_expert(self, seed, noise_std, randomize, gain=1.0, cone=False, labelling=False):
+        """Builds this episode's expert from the current (settled) state; `labelling`: a DAgger
+        episode's, whose phase follows the states the episode reaches (`Expert.label`)."""
         import libero_expert
 
-        self.expert = libero_expert.Expert(self.env, seed=seed, noise_std=noise_std, randomize=randomize, gain=gain, cone=cone)
+        self.expert = libero_expert.Expert(self.env, seed=seed, noise_std=noise_std, randomize=randomize, gain=gain, cone=cone,
+                                           labelling=labelling)
 
     def expert_step(self):
         """One step chosen by the expert: (done, label, executed, phase)."""
@@ -181,11 +183,11 @@ class LiberoTaskEnv:
     def expert_label_step(self, action):
         """Executes `action` (a policy's) after the expert chose its own for the same state
         (DAgger): (done, label, executed, phase). The expert's plan follows the states the
-        policy's actions lead to, so its label is what it would do where the policy went."""
+        policy's actions lead to (`Expert.label`), so its label is what it would do where the
+        policy went."""
         if self.expert is None:
             raise RuntimeError("labelled step without an expert: the reset did not ask for one")
-        phase = self.expert.phase
-        label, _ = self.expert.act()
+        label, phase = self.expert.label()
         action = np.asarray(action, dtype=np.float64)
         done = self.step(action)
         return done, np.asarray(label, dtype=np.float64), action, phase

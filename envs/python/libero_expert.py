@@ -37,6 +37,10 @@ CLEARANCE = 0.006
 # CONE_SLOPE x (horizontal error - CONE_TOL) plus CONE_ROT_SLOPE x (rotation error - 0.05 rad),
 # capped at the approach height, so the arm descends only as fast as it centres.
 CONE_SLOPE, CONE_TOL, CONE_ROT_SLOPE = 4.0, 0.004, 0.3
+# Labelling a policy's states (`label`): the close label comes within this distance of the grasp
+# point (a small policy's closed-loop precision is ~1-1.5 cm; the fingers centre a can from
+# there), and descend falls back to approach beyond this horizontal error.
+LABEL_CLOSE_TOL, LABEL_REAPPROACH_XY = 0.012, 0.02
 
 
 class PlanError(ValueError):
@@ -175,7 +179,7 @@ class Expert:
     is also what a policy's off-path states need as labels (DAgger).
     """
 
-    def __init__(self, control_env, seed=0, noise_std=0.0, randomize=False, gain=1.0, cone=False):
+    def __init__(self, control_env, seed=0, noise_std=0.0, randomize=False, gain=1.0, cone=False, labelling=False):
         self.env = control_env.env  # the robosuite task env behind LIBERO's wrapper
         self.sim = self.env.sim
         self.goals = parse_goals(self.env)
@@ -192,6 +196,7 @@ class Expert:
         self.target_rot = self.start_rot
         self.goal_index = 0
         self.attempts = 0
+        self.labelling = bool(labelling)  # (or the first `label`): the phase follows the state
         self._start_goal()
 
     # --- simulator reads -------------------------------------------------------------
@@ -343,8 +348,33 @@ class Expert:
         rot = np.clip(rot_err / self.rot_full_scale, -1.0, 1.0)
         return np.concatenate([pos, rot, [gripper]]), float(np.linalg.norm(err))
 
+    def label(self):
+        """DAgger: (label, phase), the clean action the expert would take at the state a policy
+        reached and the phase it chose it in.
+
+        Run on its own clock the plan mislabels a policy's states: it closes on a time-out
+        wherever the arm is, and labels "open" while the policy already holds the object.
+        Here the phase follows the state instead: a grasp the policy made (both finger pads
+        on the object) skips to lift; descend returns to approach when the arm is off to the
+        side; and the close label comes only at the grasp point (LABEL_CLOSE_TOL), never on a
+        time-out. A closed, empty gripper keeps the approach's open label: let go, retry."""
+        self.labelling = True
+        self._follow()
+        phase = self.phase
+        return self.act()[0], phase
+
+    def _follow(self):
+        eef = self._eef_pos()
+        if self.phase in ("approach", "descend", "close") and self._grasped():
+            self._grasp_made(eef)
+        elif self.phase == "descend" and np.linalg.norm(eef[:2] - self.grasp[:2]) > LABEL_REAPPROACH_XY:
+            self._set_phase("approach")
+
     def act(self):
-        """(label, executed): the clean expert action and the one to execute (7-D each)."""
+        """(label, executed): the clean expert action and the one to execute (7-D each). In a
+        labelled episode (`label`) the phase first follows the state, on the expert's turns too."""
+        if self.labelling:
+            self._follow()
         label = self._act()
         executed = label.copy()
         if self.noise_std > 0:
@@ -364,20 +394,21 @@ class Expert:
             if eef[2] < target[2] - 0.03 and np.linalg.norm(eef[:2] - target[:2]) > 0.03:
                 target = np.array([eef[0], eef[1], target[2]])
             a, err = self._command(target, OPEN)
-            if (err < 0.012 and self.rot_err < 0.08) or self.phase_steps > 80:
+            if (err < 0.012 and self.rot_err < 0.08) or (self.phase_steps > 80 and not self.labelling):
                 self._set_phase("descend")
             return a
         if p == "descend":
             a, err = self._command(self.grasp, OPEN)
-            if (err < 0.006 and self.phase_steps > 2) or self.phase_steps > 40:
+            if self.labelling:
+                if err < LABEL_CLOSE_TOL:
+                    self._set_phase("close")
+            elif (err < 0.006 and self.phase_steps > 2) or self.phase_steps > 40:
                 self._set_phase("close")
             return a
         if p == "close":
             a, _ = self._command(self.grasp, CLOSE)
             if self.phase_steps >= 12:
-                self.carry_z = None
-                self.grip_offset = self._box(self.obj).centre - eef  # where the object hangs
-                self._set_phase("lift")
+                self._grasp_made(eef)
             return a
         if p == "lift":
             if self.carry_z is None:
@@ -451,10 +482,21 @@ class Expert:
         if eef[2] < target[2] - 0.03 and dxy > 0.03:
             target = np.array([eef[0], eef[1], target[2]])
         a, err = self._command(target, OPEN)
-        at_grasp = np.linalg.norm(eef - self.grasp) < 0.006 and self.rot_err < 0.08
-        if at_grasp or self.phase_steps > 120:
+        tol = LABEL_CLOSE_TOL if self.labelling else 0.006
+        at_grasp = np.linalg.norm(eef - self.grasp) < tol and self.rot_err < 0.08
+        if at_grasp or (self.phase_steps > 120 and not self.labelling):
             self._set_phase("close")
         return a
+
+    def _grasp_made(self, eef):
+        self.carry_z = None
+        self.grip_offset = self._box(self.obj).centre - eef  # where the object hangs
+        self._set_phase("lift")
+
+    def _grasped(self):
+        """Both finger pads touch the object (robosuite's grasp check)."""
+        env = self.env
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=env.objects_dict[self.obj]))
 
     def _holding(self, eef):
         """The object still hangs where it hung when the fingers closed (within 3 cm)."""

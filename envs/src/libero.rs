@@ -70,7 +70,7 @@ impl<'py> LiberoEnv<'py> {
             bail!("the scripted expert has no plan for {} task {}: {reason}", self.spec.benchmark, self.spec.task_index);
         }
         self.env
-            .call_method1("start_expert", (spec.seed, spec.noise_std, spec.randomize, spec.gain, spec.cone))
+            .call_method1("start_expert", (spec.seed, spec.noise_std, spec.randomize, spec.gain, spec.cone, spec.labelling))
             .map_err(|e| py_error(py, e))?;
         Ok(())
     }

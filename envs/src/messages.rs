@@ -69,6 +69,9 @@ pub struct ExpertSpec {
     /// Approach and descend as one cone-shaped funnel onto the grasp point (labels a
     /// continuous function of the pose) instead of two phases.
     pub cone: bool,
+    /// DAgger labelling (`record --expert-labels`): the expert's phase follows the states the
+    /// episode reaches, on the policy's turns and its own (`Expert.label` in libero_expert.py).
+    pub labelling: bool,
 }
 
 /// Who chooses the actions of a step request.

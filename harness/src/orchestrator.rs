@@ -502,10 +502,10 @@ impl Orchestrator<'_> {
     }
 
     fn start(&self, pool: &mut WorkerPool, id: usize, plan: EpisodePlan, infra_retries: u32) -> Running {
+        let spec = |e: &ExpertSettings, labelling| ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize, gain: e.gain, cone: e.cone, labelling };
         let expert = match &self.actor {
-            Actor::Expert(e) | Actor::Labelled(_, Labeller { expert: e, .. }) => {
-                Some(ExpertSpec { seed: noise_seed(&plan, u64::MAX), noise_std: e.noise_std, randomize: e.randomize, gain: e.gain, cone: e.cone })
-            }
+            Actor::Expert(e) => Some(spec(e, false)),
+            Actor::Labelled(_, Labeller { expert: e, .. }) => Some(spec(e, true)),
             Actor::Policy(_) => None,
         };
         match &plan.kitchen {
