@@ -93,6 +93,11 @@ pub struct DataConfig {
     /// Future steps τ whose depth is supervised (the paper: every τ in 0..=H).
     #[serde(default)]
     pub depth_steps: Vec<usize>,
+    /// Per state dimension, the least std the norm stats keep (0: the data's). The expert holds
+    /// the gripper's orientation within ~0.5°, so the data's std makes a policy's few degrees
+    /// of drift a 10-40 sigma input; a floor keeps such states in the range it was trained on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_std_floor: Option<Vec<f32>>,
 }
 
 fn default_all() -> String {
@@ -100,6 +105,16 @@ fn default_all() -> String {
 }
 fn default_depth_size() -> usize {
     32
+}
+
+/// Raises each state dimension's std to at least `floor`'s value (`data.state_std_floor`).
+fn floor_state_std(stats: &mut NormStats, floor: &[f32]) -> Result<()> {
+    let std = &mut stats.state.std;
+    ensure!(floor.len() == std.len(), "data.state_std_floor has {} values for a {}-D state: give one per state dimension", floor.len(), std.len());
+    for (s, &f) in std.iter_mut().zip(floor) {
+        *s = s.max(f);
+    }
+    Ok(())
 }
 
 /// Image augmentation (openpi's LIBERO training: random crop + resize on the third-person
@@ -552,7 +567,11 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
         }
         let states: Vec<Vec<f32>> = data.episodes.iter().flat_map(|e| e.state.iter().cloned()).collect();
         let actions: Vec<Vec<f32>> = data.episodes.iter().flat_map(|e| e.actions.iter().map(|a| a.to_vec())).collect();
-        NormStats::compute(&states, &actions)?.write(&ns_path)?;
+        let mut stats = NormStats::compute(&states, &actions)?;
+        if let Some(floor) = &cfg.data.state_std_floor {
+            floor_state_std(&mut stats, floor)?;
+        }
+        stats.write(&ns_path)?;
         // The config as trained (with any `base` merged in).
         std::fs::write(out.join("train.toml"), toml::to_string(&cfg)?)?;
     }
@@ -799,6 +818,14 @@ mod tests {
         let shipped = geopredict_envs::pyenv::project_root().join("checkpoints/geopredict-small-libero-object");
         assert_eq!(stage2.init.as_deref().map(|p| p.canonicalize().unwrap()), Some(shipped.canonicalize().unwrap()));
         assert_eq!((stage2.steps, stage2.seed, stage2.model_json(300).unwrap()), (1800, 1, small.model_json(300).unwrap()));
+        // The fine-tune (a DAgger round, or its control): small's model, data and augmentation
+        // from the default checkpoint, 1000 steps on a fresh warm-up and cosine to 1e-5.
+        let finetune = TrainConfig::load(&tasks_train("small-finetune.toml")).unwrap();
+        let default = geopredict_envs::pyenv::project_root().join("checkpoints/geopredict-small-libero-object-3seeds");
+        assert_eq!(finetune.init.as_deref().map(|p| p.canonicalize().unwrap()), Some(default.canonicalize().unwrap()));
+        let s = finetune.optim.schedule;
+        assert_eq!((finetune.steps, s.warmup_steps, s.peak_lr, s.decay_steps, s.end_lr), (1000, 50, 3e-4, 1000, 1e-5));
+        assert_eq!((finetune.batch_size, &finetune.data, finetune.augment, finetune.model_json(300).unwrap()), (small.batch_size, &small.data, small.augment, small.model_json(300).unwrap()));
         // The DAgger recipe: small without its crop, then a round from that checkpoint.
         let smooth = TrainConfig::load(&tasks_train("small-smooth.toml")).unwrap();
         assert_eq!((smooth.augment.crop_scale, smooth.steps, smooth.model_json(300).unwrap()), (1.0, small.steps, small.model_json(300).unwrap()));
@@ -849,11 +876,33 @@ mod tests {
                 assert_eq!((lever.steps, lever.batch_size, &lever.data, lever.augment, lever.optim, m), (small.steps, small.batch_size, &small.data, small.augment, small.optim, base.clone()), "{file}");
             }
         }
+        // The norm-stats floor: small's recipe with only data.state_std_floor set (orientation
+        // 0.1 rad, fingers 1 cm); small itself has none, so its config (and hash) is unchanged.
+        assert!(small.data.state_std_floor.is_none() && !toml::to_string(&small.data).unwrap().contains("floor"));
+        for (file, seed) in [("small-statefloor.toml", 0), ("small-statefloor-seed1.toml", 1)] {
+            let floored = TrainConfig::load(&tasks_train(file)).unwrap();
+            assert_eq!((floored.seed, floored.data.state_std_floor.clone()), (seed, Some(vec![0.0, 0.0, 0.0, 0.1, 0.1, 0.1, 0.01, 0.01])), "{file}");
+            let data = DataConfig { state_std_floor: None, ..floored.data.clone() };
+            assert_eq!((floored.steps, &data, floored.augment, floored.optim, floored.model_json(300).unwrap()), (small.steps, &small.data, small.augment, small.optim, small.model_json(300).unwrap()), "{file}");
+        }
         // A drop of a key the base lacks is an error, not a silent no-op.
         let dir = tempfile::tempdir().unwrap();
         let bad = dir.path().join("bad.toml");
         std::fs::write(&bad, format!("base = {:?}\ndrop = [\"model.nothing\"]\n", tasks_train("small.toml").display().to_string())).unwrap();
         assert!(TrainConfig::load(&bad).unwrap_err().to_string().contains("no such key"));
+    }
+
+    #[test]
+    fn state_std_floor_raises_only_the_narrow_dimensions() {
+        let states = vec![vec![0.0, 3.14, 0.04], vec![1.0, 3.16, 0.04]];
+        let mut stats = NormStats::compute(&states, &[vec![0.0]]).unwrap();
+        let mean = stats.state.mean.clone();
+        floor_state_std(&mut stats, &[0.0, 0.1, 0.01]).unwrap();
+        assert_eq!(stats.state.std, vec![0.5, 0.1, 0.01]);
+        // The mean and the actions' stats are the data's.
+        assert_eq!((&stats.state.mean, &stats.actions.std), (&mean, &vec![0.0]));
+        let err = floor_state_std(&mut stats, &[0.1]).unwrap_err().to_string();
+        assert!(err.contains("1 values for a 3-D state"), "{err}");
     }
 
     #[test]
