@@ -10,7 +10,7 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/geopredict-eval/target
 export GEOPREDICT_ROOT="$PWD"
 export CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-2}"
 
-default_args=(--suite libero-object --tasks 0 --first-trial 40 --trials 2 --policy geopredict --checkpoint checkpoints/geopredict-small-libero-object-3seeds)
+default_args=(--suite libero-object --tasks 0 --first-trial 40 --trials 2 --policy geopredict --checkpoint checkpoints/geopredict-small-libero-object-3seeds --noise-scale 0)
 
 if [ $# -eq 0 ]; then
     set -- "${default_args[@]}"

@@ -28,6 +28,10 @@ fn bad_suite_protocol_task_and_trials_are_refused_with_what_to_do() {
     assert!(err.contains("0..9"), "{err}");
     let err = one_error_line(&["--suite", "libero-goal", "--trials", "51", "--out", o]);
     assert!(err.contains("50"), "{err}");
+    let err = one_error_line(&["--suite", "libero-goal", "--noise-scale=-1", "--out", o]);
+    assert!(err.contains("--noise-scale") && err.contains(">= 0"), "{err}");
+    let err = one_error_line(&["--suite", "libero-goal", "--noise-scale", "0", "--out", o]);
+    assert!(err.contains("--policy pi0|geopredict"), "the zero policy samples nothing: {err}");
     assert!(!out.exists(), "nothing was written for refused runs");
 }
 

@@ -33,3 +33,21 @@ fn goal_state_records_success_and_benchmark_state_records_failure() {
     assert_eq!(rec["failure_kind"], "policy");
     assert_eq!(rec["steps"], 10);
 }
+
+#[test]
+fn fresh_init_states_from_liberos_sampler_run_as_episodes_the_benchmark_never_had() {
+    let tmp = tempfile::tempdir().unwrap();
+    let fresh = tmp.path().join("fresh.npy");
+    // The tool itself refuses a state equal to one of the benchmark's 50.
+    let out = python_tool("make_init_states.py", &["--benchmark", "libero_object", "--task", "0", "--n", "2", "--seed", "1000", "--out", fresh.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("2 init states"), "{out:?}");
+    let run = tmp.path().join("run");
+    eval_ok(&[
+        "--suite", "libero-object", "--tasks", "0", "--trials", "2", "--workers", "1", "--max-steps", "2",
+        "--init-states", fresh.to_str().unwrap(), "--rerun", "off", "--out", run.to_str().unwrap(),
+    ]);
+    let recs = records(&run);
+    assert_eq!(recs.iter().map(|r| r["init_state_index"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1]);
+    // Two draws place the arm differently (the joints' initialization noise), so they are two episodes.
+    assert_ne!(recs[0]["final_eef_pos"], recs[1]["final_eef_pos"]);
+}

@@ -1,6 +1,7 @@
 //! The shipped checkpoint through the README's main command (`scripts/eval.sh` with no
 //! arguments, whose default arguments this test reads from the script): it loads, runs the
-//! held-out init states in closed loop, and succeeds at least once.
+//! held-out init states in closed loop (with the sampler the script names, `--noise-scale 0`),
+//! and succeeds at least once.
 
 mod common;
 

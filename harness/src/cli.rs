@@ -269,6 +269,12 @@ pub struct RunArgs {
     /// predicted depth into the recordings (costs a render per camera; actions are unchanged).
     #[arg(long)]
     pub predicted_depth: bool,
+    /// pi0/GeoPredict: standard deviation of the flow-matching sampler's initial noise. 1 is
+    /// pi0's N(0, 1); 0 integrates from zero noise, one deterministic chunk per observation
+    /// (as openpi's pi0-FAST decodes greedily at its default temperature 0). Part of the
+    /// policy's identity, so runs at different scales never resume or merge into one table.
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f32,
     /// Output folder (default: results/<suite>_<policy>_<protocol>_<UTC time>). An existing
     /// folder of the same protocol and policy is resumed.
     #[arg(long)]
@@ -404,6 +410,8 @@ pub struct RunSpec {
     pub video: KeepRecordings,
     pub video_max: Option<usize>,
     pub predicted_depth: bool,
+    /// `--noise-scale`: the sampler's initial noise std (1 = pi0's).
+    pub noise_scale: f32,
     pub out: PathBuf,
     /// With `--policy expert`.
     pub expert: Option<ExpertSettings>,
@@ -555,6 +563,12 @@ impl RunArgs {
             }
             protocol.cameras.clear();
         }
+        if !(self.noise_scale.is_finite() && self.noise_scale >= 0.0) {
+            bail!("--noise-scale must be a finite number >= 0 (1 is pi0's sampler, 0 deterministic); got {}", self.noise_scale);
+        }
+        if self.noise_scale != 1.0 && !(policy == "pi0" || policy == "geopredict") {
+            bail!("--noise-scale is for --policy pi0|geopredict (a served policy samples its own noise)");
+        }
         if self.predicted_depth && policy != "geopredict" {
             bail!("--predicted-depth needs --policy geopredict (only GeoPredict predicts depth)");
         }
@@ -592,6 +606,7 @@ impl RunArgs {
             video: self.video,
             video_max: self.video_max.0,
             predicted_depth: self.predicted_depth,
+            noise_scale: self.noise_scale,
             out,
             expert,
             labeller: None,
@@ -729,6 +744,21 @@ mod tests {
         assert_ne!(base.protocol.hash(), seeded.protocol.hash());
         let official = args(&["--suite", "libero-goal", "--protocol", "libero-official"]).unwrap();
         assert_eq!(official.trials, 20);
+    }
+
+    #[test]
+    fn the_sampler_noise_scale_is_part_of_the_policy_identity() {
+        let ckpt = ["--suite", "libero-object", "--policy", "geopredict", "--checkpoint", "checkpoints/x"];
+        let pi0_sampler = args(&ckpt).unwrap();
+        assert_eq!(pi0_sampler.noise_scale, 1.0);
+        assert!(!crate::run::policy_id(&pi0_sampler, "geopredict").contains("noise_scale"), "pi0's sampler keeps the plain id");
+        let deterministic = args(&[&ckpt[..], &["--noise-scale", "0"]].concat()).unwrap();
+        let id = crate::run::policy_id(&deterministic, "geopredict");
+        assert!(id.ends_with("@noise_scale=0"), "{id}");
+        assert_ne!(id, crate::run::policy_id(&args(&[&ckpt[..], &["--noise-scale", "0.5"]].concat()).unwrap(), "geopredict"));
+        let err = |a: &[&str]| args(a).unwrap_err().to_string();
+        assert!(err(&[&ckpt[..], &["--noise-scale", "nan"]].concat()).contains("finite number >= 0"));
+        assert!(err(&["--suite", "libero-object", "--policy", "expert", "--noise-scale", "0"]).contains("--policy pi0|geopredict"));
     }
 
     #[test]

@@ -39,7 +39,7 @@ pub fn make_policy(spec: &RunSpec) -> Result<(Box<dyn Policy>, Option<String>)> 
         let hash = remote.metadata_hash();
         return Ok((Box::new(remote), Some(hash)));
     }
-    let policy = load_policy(&spec.policy, spec.checkpoint.as_deref(), spec.tokenizer.as_deref(), spec.no_normalize, spec.predicted_depth)?;
+    let policy = load_policy(&spec.policy, spec.checkpoint.as_deref(), spec.tokenizer.as_deref(), spec.no_normalize, spec.predicted_depth, spec.noise_scale)?;
     if let Some(keys) = policy.image_keys() {
         let fed: Vec<&String> = spec.protocol.policy_cameras.values().collect();
         if !fed.iter().any(|k| keys.contains(k)) {
@@ -55,7 +55,14 @@ pub fn make_policy(spec: &RunSpec) -> Result<(Box<dyn Policy>, Option<String>)> 
 }
 
 /// An in-process policy: `zero`, `zero-predicting`, or a `pi0` / `geopredict` checkpoint.
-pub fn load_policy(name: &str, checkpoint: Option<&Path>, tokenizer: Option<&Path>, no_normalize: bool, predicted_depth: bool) -> Result<Box<dyn Policy>> {
+pub fn load_policy(
+    name: &str,
+    checkpoint: Option<&Path>,
+    tokenizer: Option<&Path>,
+    no_normalize: bool,
+    predicted_depth: bool,
+    noise_scale: f32,
+) -> Result<Box<dyn Policy>> {
     match name {
         "zero" => Ok(Box::new(ZeroPolicy::new(ZERO_POLICY_HORIZON))),
         "zero-predicting" => Ok(Box::new(ZeroPolicy::predicting(ZERO_POLICY_HORIZON))),
@@ -86,6 +93,7 @@ pub fn load_policy(name: &str, checkpoint: Option<&Path>, tokenizer: Option<&Pat
                 _ => {}
             }
             policy.predict_depth = predicted_depth;
+            policy.noise_scale = noise_scale;
             Ok(Box::new(policy))
         }
         other => bail!("unknown policy {other}; valid: zero, zero-predicting, pi0, geopredict"),
@@ -93,11 +101,17 @@ pub fn load_policy(name: &str, checkpoint: Option<&Path>, tokenizer: Option<&Pat
 }
 
 /// What records and run folders call the policy: its name, plus the checkpoint folder, so
-/// that a folder is never resumed with other weights.
+/// that a folder is never resumed with other weights, plus a sampler noise scale other than
+/// pi0's (`@noise_scale=S`), so that runs of the two samplers never mix.
 pub fn policy_id(spec: &RunSpec, name: &str) -> String {
-    match &spec.checkpoint {
+    let id = match &spec.checkpoint {
         Some(dir) => format!("{name}:{}", std::fs::canonicalize(dir).unwrap_or_else(|_| dir.clone()).display()),
         None => name.to_string(),
+    };
+    if spec.noise_scale == 1.0 {
+        id
+    } else {
+        format!("{id}@noise_scale={}", spec.noise_scale)
     }
 }
 

@@ -31,6 +31,8 @@ pub struct Pi0Policy {
     /// GeoPredict only: also decode the Gaussians of the current step and render each env
     /// camera's predicted depth (for the Rerun recording; never needed for actions).
     pub predict_depth: bool,
+    /// Standard deviation of the initial sampling noise (pi0: 1.0).
+    pub noise_scale: f32,
 }
 
 /// Initial sampling noise `[horizon * action_dim]`, N(0,1), from its own seeded RNG so that a
@@ -68,7 +70,7 @@ impl Pi0Policy {
                 t.vocab_size()
             );
         }
-        Ok(Self { model, norm_stats, tokenizer, layout: ckpt.layout, robot_action_dim: ROBOT_ACTION_DIM, predict_depth: false })
+        Ok(Self { model, norm_stats, tokenizer, layout: ckpt.layout, robot_action_dim: ROBOT_ACTION_DIM, predict_depth: false, noise_scale: 1.0 })
     }
 
     /// Builds the batched model inputs (images, masks, tokens, normalised padded state).
@@ -79,7 +81,9 @@ impl Pi0Policy {
     /// `[B, horizon, action_dim]` noise, one seeded RNG per observation.
     pub fn noise(&self, batch: &[PolicyObservation]) -> Result<Tensor> {
         let cfg = &self.model.cfg;
-        let data: Vec<f32> = batch.iter().flat_map(|o| noise_for_seed(o.noise_seed, cfg.action_horizon, cfg.action_dim)).collect();
+        let scale = self.noise_scale;
+        let data: Vec<f32> =
+            batch.iter().flat_map(|o| noise_for_seed(o.noise_seed, cfg.action_horizon, cfg.action_dim)).map(|n| n * scale).collect();
         Ok(Tensor::from_vec(data, (batch.len(), cfg.action_horizon, cfg.action_dim), self.model.device())?)
     }
 }

@@ -160,7 +160,7 @@ fn a_saved_checkpoint_loads_as_a_policy_with_the_in_memory_actions() {
     // The in-memory model over the trained values (detached: the inference kernels).
     let tensors = t.trainable.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().detach())).collect();
     let model = Pi0::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).unwrap();
-    let mut in_memory = Pi0Policy { model, norm_stats: None, tokenizer: loaded.tokenizer.clone(), layout: loaded.layout, robot_action_dim: 7, predict_depth: false };
+    let mut in_memory = Pi0Policy { model, norm_stats: None, tokenizer: loaded.tokenizer.clone(), layout: loaded.layout, robot_action_dim: 7, predict_depth: false, noise_scale: 1.0 };
     let obs = PolicyObservation {
         images: ["base_0_rgb", "left_wrist_0_rgb"].iter().map(|k| PolicyImage { key: k.to_string(), height: 16, width: 16, rgb: (0..768).map(|i| (i * 7 % 256) as u8).collect() }).collect(),
         state: vec![0.1; 8],
@@ -175,11 +175,20 @@ fn a_saved_checkpoint_loads_as_a_policy_with_the_in_memory_actions() {
     assert_eq!(got[0].actions.len(), 4);
     assert_eq!(got[0].actions, want[0].actions);
     assert_eq!(got[0].predictions, want[0].predictions);
+    // `--noise-scale 0`: the sampler integrates from zero noise, one chunk whatever the seed,
+    // and not pi0's N(0, 1) chunk.
+    loaded.noise_scale = 0.0;
+    let other_seed = PolicyObservation { noise_seed: 6, ..obs.clone() };
+    let zero = loaded.infer(std::slice::from_ref(&obs)).unwrap();
+    assert_eq!(zero[0].actions, loaded.infer(std::slice::from_ref(&other_seed)).unwrap()[0].actions);
+    assert_ne!(zero[0].actions, got[0].actions);
+    loaded.noise_scale = 1.0;
+    assert_ne!(loaded.infer(std::slice::from_ref(&other_seed)).unwrap()[0].actions, got[0].actions, "at scale 1 the seed matters");
     // And the training moved the weights: a fresh model acts differently.
     let fresh = new_trainer(&cfg);
     let tensors = fresh.trainable.named_vars().into_iter().map(|(n, v)| (n, v.as_tensor().detach())).collect();
     let model = Pi0::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu)).unwrap();
-    let mut untrained = Pi0Policy { model, norm_stats: None, tokenizer: loaded.tokenizer.clone(), layout: loaded.layout, robot_action_dim: 7, predict_depth: false };
+    let mut untrained = Pi0Policy { model, norm_stats: None, tokenizer: loaded.tokenizer.clone(), layout: loaded.layout, robot_action_dim: 7, predict_depth: false, noise_scale: 1.0 };
     assert_ne!(untrained.infer(std::slice::from_ref(&obs)).unwrap()[0].actions, want[0].actions);
     let _ = std::fs::remove_dir_all(&dir);
 }

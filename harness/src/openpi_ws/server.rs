@@ -188,7 +188,7 @@ fn fail(ws: &mut tungstenite::WebSocket<TcpStream>, msg: &str) -> Result<()> {
 /// (the real port when `--port 0`) and serves until killed.
 pub fn run(args: &crate::cli::ServeArgs) -> Result<()> {
     anyhow::ensure!(args.max_batch >= 1, "--max-batch must be at least 1");
-    let policy = crate::run::load_policy(&args.policy, args.checkpoint.as_deref(), args.tokenizer.as_deref(), args.no_normalize, false)?;
+    let policy = crate::run::load_policy(&args.policy, args.checkpoint.as_deref(), args.tokenizer.as_deref(), args.no_normalize, false, 1.0)?;
     let hash = crate::run::checkpoint_hash(args.checkpoint.as_deref(), args.tokenizer.as_deref())?;
     let listener = TcpListener::bind((args.host.as_str(), args.port)).with_context(|| format!("cannot listen on {}:{}; choose another --port", args.host, args.port))?;
     let addr = listener.local_addr()?;
