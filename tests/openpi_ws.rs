@@ -100,6 +100,7 @@ fn openpis_client_gets_chunks_from_our_server_and_bad_frames_get_openpis_error_p
     assert_eq!(report["actions_finite"], true);
     assert_eq!(report["metadata"]["policy"], "pi0");
     assert_eq!(report["metadata"]["checkpoint_hash"].as_str().map(str::len), Some(12), "{report}");
+    assert_eq!(report["metadata"]["noise_scale"], 1.0, "pi0's sampler unless --noise-scale says otherwise: {report}");
     assert_eq!(report["server_timing"], serde_json::json!(["infer_ms"]), "a connection's first response has no previous round");
     assert_eq!(report["second_server_timing"], serde_json::json!(["infer_ms", "prev_total_ms"]));
     // openpi's client sends no seed: the server seeds by request order on the connection.

@@ -157,6 +157,10 @@ pub struct ServeArgs {
     /// Milliseconds the policy waits for more requests after the first of a batch.
     #[arg(long, default_value_t = 5)]
     pub batch_wait_ms: u64,
+    /// Standard deviation of the sampler's initial noise, as for a run (1 = pi0's N(0, 1);
+    /// 0 deterministic); sent to clients in the metadata.
+    #[arg(long, default_value_t = 1.0)]
+    pub noise_scale: f32,
 }
 
 #[derive(Debug, Clone, Args)]
