@@ -26,14 +26,9 @@ def main():
     ap.add_argument("--out", required=True)
     args = ap.parse_args()
 
-    from libero.libero import benchmark, get_libero_path
-    from libero.libero.envs import OffScreenRenderEnv
+    from task_env import open_task_env
 
-    suite = benchmark.get_benchmark_dict()[args.benchmark]()
-    task = suite.get_task(args.task)
-    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
-    env = OffScreenRenderEnv(bddl_file_name=bddl, camera_names=["agentview"], camera_heights=64,
-                             camera_widths=64, hard_reset=False)
+    suite, task, env = open_task_env(args.benchmark, args.task)
     env.seed(0)
     env.reset()
     env.set_init_state(suite.get_task_init_states(args.task)[args.init_state])
