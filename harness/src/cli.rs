@@ -433,6 +433,14 @@ pub struct RunSpec {
     pub robocasa: Option<crate::robocasa::RoboCasaRun>,
 }
 
+/// Refuses a `--noise-scale` that is negative or not finite (runs and `serve` alike).
+pub fn check_noise_scale(scale: f32) -> Result<()> {
+    if !(scale.is_finite() && scale >= 0.0) {
+        bail!("--noise-scale must be a finite number >= 0 (1 is pi0's sampler, 0 deterministic); got {scale}");
+    }
+    Ok(())
+}
+
 /// Refuses expert settings outside their ranges, in one line each.
 fn check_expert_settings(e: &ExpertSettings) -> Result<()> {
     if !(e.gain > 0.0 && e.gain <= 1.0) {
@@ -567,9 +575,7 @@ impl RunArgs {
             }
             protocol.cameras.clear();
         }
-        if !(self.noise_scale.is_finite() && self.noise_scale >= 0.0) {
-            bail!("--noise-scale must be a finite number >= 0 (1 is pi0's sampler, 0 deterministic); got {}", self.noise_scale);
-        }
+        check_noise_scale(self.noise_scale)?;
         if self.noise_scale != 1.0 && !(policy == "pi0" || policy == "geopredict") {
             bail!("--noise-scale is for --policy pi0|geopredict (a served policy samples its own noise)");
         }
