@@ -4,7 +4,7 @@
 
 mod common;
 
-use geopredict_envs::messages::Observation;
+use geopredict_envs::messages::{Observation, Rendering};
 use geopredict_harness::orchestrator::{plan_episodes, reset_request};
 use geopredict_harness::protocol::{resolve_suites, Protocol};
 
@@ -31,7 +31,7 @@ fn harness_observations(protocol: &str, suite: &str, task: usize, inits: &[usize
     let protocol = Protocol::load(protocol).unwrap();
     let suites = resolve_suites(suite).unwrap();
     let plan = plan_episodes(&protocol, &suites, Some(&[task]), 0..EPISODES, None).unwrap();
-    let resets: Vec<_> = inits.iter().map(|&k| reset_request(&protocol, &plan[k], None)).collect();
+    let resets: Vec<_> = inits.iter().map(|&k| reset_request(&protocol, &plan[k], None, Rendering::RGBD)).collect();
     common::reset_observations(&resets)
 }
 

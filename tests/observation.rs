@@ -3,7 +3,7 @@
 
 mod common;
 
-use geopredict_envs::messages::{CameraObs, Observation};
+use geopredict_envs::messages::{CameraObs, Observation, Rendering};
 use geopredict_harness::orchestrator::{plan_episodes, reset_request};
 use geopredict_harness::protocol::{resolve_suites, Protocol};
 
@@ -12,7 +12,7 @@ fn first_observation() -> Observation {
     let protocol = Protocol::load("openpi").unwrap();
     let suites = resolve_suites("libero-spatial").unwrap();
     let plan = plan_episodes(&protocol, &suites, Some(&[0]), 0..1, None).unwrap();
-    common::reset_observations(&[reset_request(&protocol, &plan[0], None)]).remove(0)
+    common::reset_observations(&[reset_request(&protocol, &plan[0], None, Rendering::RGBD)]).remove(0)
 }
 
 fn depth_at(cam: &CameraObs, row: usize, col: usize) -> f64 {

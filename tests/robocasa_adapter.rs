@@ -11,7 +11,7 @@ mod common;
 use std::process::Command;
 use std::time::Duration;
 
-use geopredict_envs::messages::{FromWorker, KitchenScene, KitchenSpec, StepActions, StepRequest, ToWorker};
+use geopredict_envs::messages::{FromWorker, KitchenScene, KitchenSpec, Rendering, StepActions, StepRequest, ToWorker};
 use geopredict_envs::pyenv::{PythonEnv, Stack};
 use geopredict_harness::workers::{Event, WorkerPool};
 use serde_json::Value;
@@ -156,7 +156,7 @@ fn a_robocasa_worker_builds_steps_and_observes_one_env_per_trial() {
         // Ten steps of +x in the base frame with the gripper open: the hand moves forward.
         let x0 = started.obs.eef_pos[0];
         let push = vec![vec![1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]; 10];
-        pool.send(0, &ToWorker::Step(StepRequest { actions: StepActions::Given(push), observe_each_step: false }));
+        pool.send(0, &ToWorker::Step(StepRequest { actions: StepActions::Given(push), observe_each_step: false, rendering: Rendering::RGB }));
         let FromWorker::Stepped(stepped) = next_message(&pool) else { panic!("trial {seed}: no Stepped") };
         assert_eq!((stepped.steps_run, stepped.done), (10, false), "the cube is not lifted by pushing past it");
         assert!(stepped.obs.eef_pos[0] > x0 + 0.05, "hand x {x0} -> {}", stepped.obs.eef_pos[0]);
@@ -165,12 +165,12 @@ fn a_robocasa_worker_builds_steps_and_observes_one_env_per_trial() {
     // A 6-D command and an expert step are refused in one line each, and the worker answers the
     // next trial.
     let bad = StepActions::Given(vec![vec![0.0; 6]]);
-    pool.send(0, &ToWorker::Step(StepRequest { actions: bad, observe_each_step: false }));
+    pool.send(0, &ToWorker::Step(StepRequest { actions: bad, observe_each_step: false, rendering: Rendering::RGB }));
     let FromWorker::Failed { message } = next_message(&pool) else { panic!("a 6-D command was accepted") };
     assert!(message.contains("7 numbers"), "{message}");
     pool.send(0, &ToWorker::StartKitchen(plain_trial(7)));
     assert!(matches!(next_message(&pool), FromWorker::KitchenStarted(_)));
-    pool.send(0, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps: 1 }, observe_each_step: false }));
+    pool.send(0, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps: 1 }, observe_each_step: false, rendering: Rendering::RGB }));
     let FromWorker::Failed { message } = next_message(&pool) else { panic!("an expert step ran on RoboCasa") };
     assert!(message.contains("LIBERO tasks only"), "{message}");
     pool.send(0, &ToWorker::Shutdown);

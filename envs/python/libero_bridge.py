@@ -104,6 +104,16 @@ class LiberoTaskEnv:
         )
         if fast_render and rendering:
             self._fast_render()
+        # Which frames render (see `_switchable_rgb`): set per request by `configure_rendering`.
+        self.frames_rendered = 0
+        self._render_depth = True
+        self._render_unread = False
+        self._rendering_on = True
+        self._rendered = rendering
+        self._rendered_depth = rendering
+        self._last_rgb = {}
+        if rendering:
+            self._install_render_switch()
         sim = self.env.sim
         self.joint_ids = [sim.model.joint_name2id(f"robot0_joint{i}") for i in range(1, 8)]
         self.obs = None
@@ -129,19 +139,100 @@ class LiberoTaskEnv:
         rc.con.free()
         rc._set_mujoco_context_and_buffers()
 
+    def _install_render_switch(self):
+        """Makes every camera's RGB sensor switchable per step, now and after hard resets.
+
+        robosuite renders a camera inside `env.step`, when its observable samples (once per
+        control step, at a substep set by the observable's own timer). The timers and every
+        observable stay as robosuite runs them (`Observable.set_enabled` would reset them);
+        only what the RGB sensor does when called is switched: render RGB, render RGB and
+        depth (robosuite's own sensor), or hand back the last frame without rendering. The
+        physics never reads a render, so the simulation is the same whichever frames render."""
+        inner = self.env.env
+        for cam in self.cameras:
+            ob = inner._observables[f"{cam}_image"]
+            if not getattr(ob._sensor, "_geopredict_switch", False):
+                ob._sensor = self._switchable_rgb(cam, ob._sensor)
+        if not getattr(inner._create_camera_sensors, "_geopredict_switch", False):
+            make = inner._create_camera_sensors
+
+            def create_camera_sensors(cam_name, *args, **kwargs):
+                sensors, names = make(cam_name, *args, **kwargs)
+                sensors = [self._switchable_rgb(cam_name, s) if n == f"{cam_name}_image" else s for s, n in zip(sensors, names)]
+                return sensors, names
+
+            create_camera_sensors._geopredict_switch = True
+            inner._create_camera_sensors = create_camera_sensors
+
+    def _switchable_rgb(self, cam, rgbd_sensor):
+        """`cam`'s RGB sensor: robosuite's (RGB and depth into the cache) when depth is read,
+        RGB alone when only RGB is, the last frame when the step's observation is not read."""
+        from robosuite.utils.mjcf_utils import IMAGE_CONVENTION_MAPPING
+        import robosuite.macros as macros
+
+        convention = IMAGE_CONVENTION_MAPPING[macros.IMAGE_CONVENTION]
+        size = self.render_size
+
+        def camera_rgb(obs_cache):
+            # Not the env's own cache: robosuite's shape check (`_check_sensor_validity`, when
+            # an observable gets a sensor) calls with a fresh dict; a frame of the right shape
+            # does, nothing is rendered.
+            checking_shape = obs_cache is not self.env.env._obs_cache
+            if checking_shape or not (self._rendering_on or self._render_unread):
+                return self._last_rgb.get(cam, np.zeros((size, size, 3), dtype=np.uint8))
+            if self._render_depth or self._render_unread:
+                img = rgbd_sensor(obs_cache)
+            else:
+                img = self.env.sim.render(camera_name=cam, width=size, height=size, depth=False)[::convention]
+            self.frames_rendered += 1
+            self._last_rgb[cam] = img
+            return img
+
+        camera_rgb.__modality__ = rgbd_sensor.__modality__
+        camera_rgb._geopredict_switch = True
+        return camera_rgb
+
+    def configure_rendering(self, depth, render_unread):
+        """For the next reset or steps: whether observed frames carry depth, and whether frames
+        nobody reads render anyway (with depth, as robosuite does by default: for benchmarks
+        and the equality checks)."""
+        self._render_depth = bool(depth)
+        self._render_unread = bool(render_unread)
+
+    def _observed(self, observed, run, check=True):
+        """Runs `run()` (which samples the cameras once) rendering the frames when `observed`;
+        checks that each camera rendered exactly once when they had to (`check`)."""
+        if not self.cameras:
+            return run()
+        self._rendering_on = bool(observed)
+        before = self.frames_rendered
+        try:
+            out = run()
+        finally:
+            self._rendering_on = False
+        rendered = self.frames_rendered - before
+        self._rendered = bool(observed) or self._render_unread
+        self._rendered_depth = self._rendered and (self._render_depth or self._render_unread)
+        if check and self._rendered and rendered != len(self.cameras):
+            raise RuntimeError(f"{rendered} camera frames rendered where {len(self.cameras)} were due: robosuite's "
+                               "camera observables did not sample once in this step, so its frame would be stale")
+        return out
+
     def num_init_states(self):
         return int(self.init_states.shape[0])
 
-    def reset(self, init_state_index, seed, reset_sim_data, fixtures=()):
+    def reset(self, init_state_index, seed, reset_sim_data, fixtures=(), observed=True):
         """`fixtures`: (root body, [x y z qw qx qy qz]) pairs set in the model after the reset and
         before the init state, which sets every joint but no fixture (the protocol's table of
         where a reference harness's episode sequence puts them). They are written as LIBERO's
-        own `_reset_internal` places fixtures: model.body_pos/body_quat, nothing recomputed."""
+        own `_reset_internal` places fixtures: model.body_pos/body_quat, nothing recomputed.
+        `observed`: the init state's observation is read (no wait steps follow), so it renders."""
         if not 0 <= init_state_index < self.num_init_states():
             raise ValueError(f"init state {init_state_index} out of range (0..{self.num_init_states() - 1})")
         np.random.seed(seed)
         self.env.seed(seed)
-        self.env.reset()
+        # Nothing reads the reset's own observation (LIBERO may reset more than once).
+        self._observed(False, self.env.reset, check=False)
         if reset_sim_data:
             # mj_resetData clears solver warm-starts left by the previous episode; without it an
             # episode's trajectory depends (at ~1e-5 m) on what this worker ran before.
@@ -160,7 +251,7 @@ class LiberoTaskEnv:
                                  "was made for another task list; regenerate it") from None
             model.body_pos[i] = pose[:3]
             model.body_quat[i] = pose[3:]
-        self.obs = self.env.set_init_state(self.init_states[init_state_index])
+        self.obs = self._observed(observed, lambda: self.env.set_init_state(self.init_states[init_state_index]))
         self.expert = None
 
     def start_expert(self, seed, noise_std, randomize, gain=1.0, cone=False, labelling=False):
@@ -171,16 +262,16 @@ class LiberoTaskEnv:
         self.expert = libero_expert.Expert(self.env, seed=seed, noise_std=noise_std, randomize=randomize, gain=gain, cone=cone,
                                            labelling=labelling)
 
-    def expert_step(self):
+    def expert_step(self, observed=True):
         """One step chosen by the expert: (done, label, executed, phase)."""
         if self.expert is None:
             raise RuntimeError("expert step without an expert: the reset did not ask for one")
         phase = self.expert.phase
         label, executed = self.expert.act()
-        done = self.step(executed)
+        done = self.step(executed, observed)
         return done, np.asarray(label, dtype=np.float64), np.asarray(executed, dtype=np.float64), phase
 
-    def expert_label_step(self, action):
+    def expert_label_step(self, action, observed=True):
         """Executes `action` (a policy's) after the expert chose its own for the same state
         (DAgger): (done, label, executed, phase). The expert's plan follows the states the
         policy's actions lead to (`Expert.label`), so its label is what it would do where the
@@ -189,7 +280,7 @@ class LiberoTaskEnv:
             raise RuntimeError("labelled step without an expert: the reset did not ask for one")
         label, phase = self.expert.label()
         action = np.asarray(action, dtype=np.float64)
-        done = self.step(action)
+        done = self.step(action, observed)
         return done, np.asarray(label, dtype=np.float64), action, phase
 
     def load_demo(self, path, demo_index):
@@ -211,22 +302,27 @@ class LiberoTaskEnv:
 
     def set_state(self, state):
         """Sets a recorded flattened MuJoCo state (as LIBERO's replay does) and refreshes the obs."""
-        self.obs = self.env.set_init_state(state)
+        self.obs = self._observed(True, lambda: self.env.set_init_state(state))
 
-    def step(self, action):
-        self.obs, _reward, done, _info = self.env.step(action)
+    def step(self, action, observed=True):
+        """One control step; its cameras render only when `observed` (or every frame renders)."""
+        self.obs, _reward, done, _info = self._observed(observed, lambda: self.env.step(action))
         return bool(done)
 
     def check_success(self):
         return bool(self.env.check_success())
 
     def observe(self):
-        """The current observation: raw (OpenGL-order) frames, metric depth and geometry."""
+        """The current observation: raw (OpenGL-order) frames, metric depth and geometry. Frames
+        come only when they rendered for this state (none after an unobserved step), depth
+        only when it rendered with them."""
         import bridge_common
 
         sim = self.env.sim
         obs = self.obs
-        cams = [bridge_common.read_camera(sim, obs, name, self.render_size, with_depth=True) for name in self.cameras]
+        cams = []
+        if self._rendered:
+            cams = [bridge_common.read_camera(sim, obs, name, self.render_size, with_depth=self._rendered_depth) for name in self.cameras]
         keypoints = np.concatenate([sim.data.xanchor[self.joint_ids], obs["robot0_eef_pos"][None, :]], axis=0)
         return {
             "cameras": cams,

@@ -45,7 +45,7 @@ mod tests {
     #[test]
     fn frames_round_trip_and_end_cleanly() {
         let msgs = vec![
-            ToWorker::Step(StepRequest { actions: StepActions::Given(vec![vec![0.0, 1.0, -1.0]]), observe_each_step: true }),
+            ToWorker::Step(StepRequest { actions: StepActions::Given(vec![vec![0.0, 1.0, -1.0]]), observe_each_step: true, rendering: crate::messages::Rendering::RGBD }),
             ToWorker::Shutdown,
         ];
         let mut buf = Vec::new();

@@ -9,7 +9,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyModule;
 
 use crate::bridge::{py_error, read_observation, vec_n};
-use crate::messages::{EnvSpec, ExpertSpec, ExpertStep, FixturePose, Observation, TaskInfo};
+use crate::messages::{EnvSpec, ExpertSpec, ExpertStep, FixturePose, Observation, Rendering, TaskInfo};
 
 pub const BRIDGE_SOURCE: &str = include_str!("../python/libero_bridge.py");
 pub const EXPERT_SOURCE: &str = include_str!("../python/libero_expert.py");
@@ -46,20 +46,34 @@ impl<'py> LiberoEnv<'py> {
         Ok(Self { env, spec: spec.clone(), task })
     }
 
-    /// Resets to init state `init_state_index`, with `fixtures` moved where they say first.
-    pub fn reset(&self, init_state_index: usize, seed: u64, reset_sim_data: bool, fixtures: &[FixturePose]) -> Result<()> {
+    /// Resets to init state `init_state_index`, with `fixtures` moved where they say first;
+    /// the init state's frames render when `observed`.
+    pub fn reset(&self, init_state_index: usize, seed: u64, reset_sim_data: bool, fixtures: &[FixturePose], observed: bool) -> Result<()> {
         let fixtures: Vec<(&str, Vec<f64>)> = fixtures.iter().map(|f| (f.body.as_str(), f.pose.to_vec())).collect();
         self.env
-            .call_method1("reset", (init_state_index, seed, reset_sim_data, fixtures))
+            .call_method1("reset", (init_state_index, seed, reset_sim_data, fixtures, observed))
             .map_err(|e| py_error(self.env.py(), e))?;
         Ok(())
     }
 
-    /// One env step; returns `done`.
-    pub fn step(&self, action: &[f64]) -> Result<bool> {
+    /// Whether observed frames carry depth and whether unread ones render too, until changed.
+    pub fn configure_rendering(&self, rendering: Rendering) -> Result<()> {
+        self.env
+            .call_method1("configure_rendering", (rendering.depth, rendering.every_step))
+            .map_err(|e| py_error(self.env.py(), e))?;
+        Ok(())
+    }
+
+    /// Camera frames this env has rendered since it was built.
+    pub fn frames_rendered(&self) -> Result<u64> {
+        Ok(self.env.getattr("frames_rendered")?.extract()?)
+    }
+
+    /// One env step, its frames rendered when `observed`; returns `done`.
+    pub fn step(&self, action: &[f64], observed: bool) -> Result<bool> {
         let py = self.env.py();
         let a = numpy::PyArray1::from_slice(py, action);
-        let done = self.env.call_method1("step", (a,)).map_err(|e| py_error(py, e))?;
+        let done = self.env.call_method1("step", (a, observed)).map_err(|e| py_error(py, e))?;
         Ok(done.extract()?)
     }
 
@@ -76,18 +90,18 @@ impl<'py> LiberoEnv<'py> {
     }
 
     /// One env step chosen by the expert; returns `done` and what the expert did.
-    pub fn expert_step(&self) -> Result<(bool, ExpertStep)> {
+    pub fn expert_step(&self, observed: bool) -> Result<(bool, ExpertStep)> {
         let py = self.env.py();
-        let r = self.env.call_method0("expert_step").map_err(|e| py_error(py, e))?;
+        let r = self.env.call_method1("expert_step", (observed,)).map_err(|e| py_error(py, e))?;
         let (done, label, executed, phase): (bool, Bound<'_, PyAny>, Bound<'_, PyAny>, String) = r.extract()?;
         Ok((done, ExpertStep { label: vec_n(&label)?, executed: vec_n(&executed)?, phase }))
     }
 
     /// Executes `action` while the expert labels the state it was taken in (DAgger).
-    pub fn expert_label_step(&self, action: &[f64]) -> Result<(bool, ExpertStep)> {
+    pub fn expert_label_step(&self, action: &[f64], observed: bool) -> Result<(bool, ExpertStep)> {
         let py = self.env.py();
         let a = numpy::PyArray1::from_slice(py, action);
-        let r = self.env.call_method1("expert_label_step", (a,)).map_err(|e| py_error(py, e))?;
+        let r = self.env.call_method1("expert_label_step", (a, observed)).map_err(|e| py_error(py, e))?;
         let (done, label, executed, phase): (bool, Bound<'_, PyAny>, Bound<'_, PyAny>, String) = r.extract()?;
         Ok((done, ExpertStep { label: vec_n(&label)?, executed: vec_n(&executed)?, phase }))
     }

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 6;
+pub const WORKER_PROTOCOL_VERSION: u32 = 7;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -45,6 +45,28 @@ pub struct ResetRequest {
     /// Fixture bodies moved here after the reset, before the init state is set (the protocol's
     /// fixture table for this init state; empty: where the reset put them).
     pub fixtures: Vec<FixturePose>,
+    /// Which frames render: only the settled state's, the observation sent back.
+    pub rendering: Rendering,
+}
+
+/// Which camera frames a request renders. A LIBERO worker renders the frames of the steps
+/// whose observation it sends back (the last step of a request, every step with
+/// `observe_each_step`, a reset's settled state) and no others; the simulation is the same
+/// either way (docs/architecture.md, "Rendering only what is read").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Rendering {
+    /// The observed frames also carry metric depth (recordings, datasets).
+    pub depth: bool,
+    /// Render RGB and depth at every step, read or not, as robosuite does by default
+    /// (`--render-every-step`: the baseline of the bench and of the equality tests).
+    pub every_step: bool,
+}
+
+impl Rendering {
+    /// Observed RGB only, nothing else rendered: a policy's own inputs.
+    pub const RGB: Rendering = Rendering { depth: false, every_step: false };
+    /// Observed RGB and depth.
+    pub const RGBD: Rendering = Rendering { depth: true, every_step: false };
 }
 
 /// One fixture's root body and where it stands: `model.body_pos` (3) then `model.body_quat`
@@ -90,9 +112,10 @@ pub enum StepActions {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepRequest {
     pub actions: StepActions,
-    /// Also observe after every step but the last (for recordings); costs a render read-out
-    /// and a transfer per step.
+    /// Also observe after every step but the last (for recordings); costs a render and a
+    /// transfer per step.
     pub observe_each_step: bool,
+    pub rendering: Rendering,
 }
 
 /// Replay one demonstration of a LIBERO HDF5 file (`data/demo_N/states`, `actions`) in the
@@ -224,6 +247,9 @@ pub struct EpisodeStarted {
     /// Seconds spent building the env, when this reset had to build one.
     pub env_build_s: Option<f64>,
     pub obs: Observation,
+    /// Camera frames this request rendered (one per camera per rendered step), by the worker's
+    /// own count.
+    pub frames_rendered: u64,
 }
 
 /// Answer to [`StepRequest`].
@@ -232,13 +258,16 @@ pub struct Stepped {
     pub steps_run: u32,
     /// `done` of the last step run (LIBERO: the task's success predicate holds).
     pub done: bool,
-    /// The observation after the last step run.
+    /// The observation after the last step run (without cameras when that step was not
+    /// observed: a `done` before the request's last step, whose frames nobody reads).
     pub obs: Observation,
     /// With `observe_each_step`: the observations after each earlier step, in order.
     pub intermediate: Vec<Observation>,
     /// With [`StepActions::Expert`] or [`StepActions::Labelled`]: the expert's label and the
     /// executed action of each step run, in order.
     pub expert: Vec<ExpertStep>,
+    /// Camera frames this request rendered, by the worker's own count.
+    pub frames_rendered: u64,
 }
 
 /// One expert step: the clean action (the training label), the one executed (label plus
@@ -359,7 +388,7 @@ mod tests {
     #[test]
     fn observation_round_trips_through_messagepack() {
         let expert = vec![ExpertStep { label: [0.5; 7], executed: [0.25; 7], phase: "lift".into() }];
-        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs(), intermediate: vec![sample_obs()], expert });
+        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs(), intermediate: vec![sample_obs()], expert, frames_rendered: 4 });
         let bytes = rmp_serde::to_vec_named(&msg).unwrap();
         let back: FromWorker = rmp_serde::from_slice(&bytes).unwrap();
         assert_eq!(back, msg);

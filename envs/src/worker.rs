@@ -17,7 +17,7 @@ use crate::bridge::load_bridge;
 use crate::framing::{read_frame, write_frame};
 use crate::libero::{identify_demo_file, LiberoEnv};
 use crate::messages::{
-    EnvSpec, EpisodeStarted, ExpertStep, FromWorker, Hello, KitchenSpec, KitchenStarted, Observation, ReplayRequest, Replayed, ResetRequest,
+    EnvSpec, EpisodeStarted, ExpertStep, FromWorker, Hello, KitchenSpec, KitchenStarted, Observation, Rendering, ReplayRequest, Replayed, ResetRequest,
     StepActions, StepRequest, Stepped, ToWorker, WORKER_PROTOCOL_VERSION,
 };
 use crate::pyenv::{PythonEnv, Stack};
@@ -116,20 +116,27 @@ fn reset<'py>(
     req: &ResetRequest,
 ) -> Result<EpisodeStarted> {
     let (e, env_build_s) = env_for(bridge, env, &req.env)?;
-    e.reset(req.init_state_index, req.seed, req.reset_sim_data, &req.fixtures)?;
-    for _ in 0..req.wait_steps {
+    let frames_before = e.frames_rendered()?;
+    e.configure_rendering(req.rendering)?;
+    // Only the settled state is read: the init state renders when no wait step follows it,
+    // else the last wait step does.
+    e.reset(req.init_state_index, req.seed, req.reset_sim_data, &req.fixtures, req.wait_steps == 0)?;
+    for i in 0..req.wait_steps {
         // openpi ignores `done` while objects settle; so do we.
-        e.step(&req.wait_action)?;
+        e.step(&req.wait_action, i + 1 == req.wait_steps)?;
     }
     // The expert reads object poses after they settled, as a human demonstrator would.
     if let Some(spec) = &req.expert {
         e.start_expert(spec)?;
     }
-    Ok(EpisodeStarted { task: e.task.clone(), env_build_s, obs: e.observe()? })
+    let obs = e.observe()?;
+    Ok(EpisodeStarted { task: e.task.clone(), env_build_s, obs, frames_rendered: e.frames_rendered()? - frames_before })
 }
 
 fn replay<'py>(bridge: &Bound<'py, pyo3::types::PyModule>, env: &mut Option<LiberoEnv<'py>>, req: &ReplayRequest) -> Result<Replayed> {
     let (e, _) = env_for(bridge, env, &req.env)?;
+    // Datasets keep every frame with its depth.
+    e.configure_rendering(Rendering::RGBD)?;
     let (demo, states, actions) = e.load_demo(&req.file, req.demo_index)?;
     let mut observations = Vec::with_capacity(states.len());
     for state in &states {
@@ -139,46 +146,63 @@ fn replay<'py>(bridge: &Bound<'py, pyo3::types::PyModule>, env: &mut Option<Libe
     Ok(Replayed { task: e.task.clone(), demo, observations, actions })
 }
 
-/// What a step request needs of an env.
+/// What a step request needs of an env. `observed`: the step's observation is read, so its
+/// frames render (a RoboCasa kitchen renders every step, as robosuite does).
 trait StepEnv {
-    fn step(&self, action: &[f64]) -> Result<bool>;
+    fn configure_rendering(&self, rendering: Rendering) -> Result<()>;
+    fn frames_rendered(&self) -> Result<u64>;
+    fn step(&self, action: &[f64], observed: bool) -> Result<bool>;
     fn observe(&self) -> Result<Observation>;
-    fn expert_step(&self) -> Result<(bool, ExpertStep)>;
-    fn expert_label_step(&self, action: &[f64]) -> Result<(bool, ExpertStep)>;
+    fn expert_step(&self, observed: bool) -> Result<(bool, ExpertStep)>;
+    fn expert_label_step(&self, action: &[f64], observed: bool) -> Result<(bool, ExpertStep)>;
 }
 
 impl StepEnv for LiberoEnv<'_> {
-    fn step(&self, action: &[f64]) -> Result<bool> {
-        LiberoEnv::step(self, action)
+    fn configure_rendering(&self, rendering: Rendering) -> Result<()> {
+        LiberoEnv::configure_rendering(self, rendering)
+    }
+    fn frames_rendered(&self) -> Result<u64> {
+        LiberoEnv::frames_rendered(self)
+    }
+    fn step(&self, action: &[f64], observed: bool) -> Result<bool> {
+        LiberoEnv::step(self, action, observed)
     }
     fn observe(&self) -> Result<Observation> {
         LiberoEnv::observe(self)
     }
-    fn expert_step(&self) -> Result<(bool, ExpertStep)> {
-        LiberoEnv::expert_step(self)
+    fn expert_step(&self, observed: bool) -> Result<(bool, ExpertStep)> {
+        LiberoEnv::expert_step(self, observed)
     }
-    fn expert_label_step(&self, action: &[f64]) -> Result<(bool, ExpertStep)> {
-        LiberoEnv::expert_label_step(self, action)
+    fn expert_label_step(&self, action: &[f64], observed: bool) -> Result<(bool, ExpertStep)> {
+        LiberoEnv::expert_label_step(self, action, observed)
     }
 }
 
 impl StepEnv for KitchenEnv<'_> {
-    fn step(&self, action: &[f64]) -> Result<bool> {
+    fn configure_rendering(&self, _rendering: Rendering) -> Result<()> {
+        Ok(())
+    }
+    fn frames_rendered(&self) -> Result<u64> {
+        Ok(0)
+    }
+    fn step(&self, action: &[f64], _observed: bool) -> Result<bool> {
         KitchenEnv::step(self, action)
     }
     fn observe(&self) -> Result<Observation> {
         KitchenEnv::observe(self)
     }
-    fn expert_step(&self) -> Result<(bool, ExpertStep)> {
+    fn expert_step(&self, _observed: bool) -> Result<(bool, ExpertStep)> {
         bail!("the scripted expert drives LIBERO tasks only (tasks/expert.toml); RoboCasa has none")
     }
-    fn expert_label_step(&self, _action: &[f64]) -> Result<(bool, ExpertStep)> {
-        self.expert_step()
+    fn expert_label_step(&self, _action: &[f64], observed: bool) -> Result<(bool, ExpertStep)> {
+        self.expert_step(observed)
     }
 }
 
 fn step(env: Option<&impl StepEnv>, req: &StepRequest) -> Result<Stepped> {
     let Some(e) = env else { bail!("step before any successful reset") };
+    e.configure_rendering(req.rendering)?;
+    let frames_before = e.frames_rendered()?;
     let mut steps_run = 0;
     let mut done = false;
     let mut intermediate = Vec::new();
@@ -188,15 +212,17 @@ fn step(env: Option<&impl StepEnv>, req: &StepRequest) -> Result<Stepped> {
         StepActions::Expert { steps } => *steps as usize,
     };
     for i in 0..n {
+        // The last step's observation is sent back; the others' only with observe_each_step.
+        let observed = req.observe_each_step || i + 1 == n;
         done = match &req.actions {
-            StepActions::Given(actions) => e.step(&actions[i])?,
+            StepActions::Given(actions) => e.step(&actions[i], observed)?,
             StepActions::Expert { .. } => {
-                let (done, step) = e.expert_step()?;
+                let (done, step) = e.expert_step(observed)?;
                 expert.push(step);
                 done
             }
             StepActions::Labelled(actions) => {
-                let (done, step) = e.expert_label_step(&actions[i])?;
+                let (done, step) = e.expert_label_step(&actions[i], observed)?;
                 expert.push(step);
                 done
             }
@@ -209,7 +235,8 @@ fn step(env: Option<&impl StepEnv>, req: &StepRequest) -> Result<Stepped> {
             intermediate.push(e.observe()?);
         }
     }
-    Ok(Stepped { steps_run, done, obs: e.observe()?, intermediate, expert })
+    let obs = e.observe()?;
+    Ok(Stepped { steps_run, done, obs, intermediate, expert, frames_rendered: e.frames_rendered()? - frames_before })
 }
 
 /// The kernel kills this worker when the orchestrator dies, even by SIGKILL (a closed stdin

@@ -1,9 +1,17 @@
-//! `geopredict-eval bench`: env-steps/s through geopredict-eval (zero policy) beside a plain
-//! Python loop over the same env, task, init states, cameras and render settings, with 1 and
-//! 2 processes, interleaved in one run so both sides see the same machine load.
+//! `geopredict-eval bench`: env-steps/s of geopredict-eval beside plain Python loops over the
+//! same env, task, init states and render size, with 1 and 2 processes, interleaved in one
+//! run so every configuration sees the same machine load:
 //!
-//! Both sides count wait steps plus policy steps, and time from the first reset to the last
-//! step, env construction excluded.
+//! - `openpi client loop`: as openpi's LIBERO client runs, both cameras rendered and
+//!   transformed (rotate, resize with padding to 224) at every step (`plain_loop.py`);
+//! - `physics floor`: the same loop with no cameras at all;
+//! - `geopredict-eval zero` and `geopredict-eval <checkpoint>`: the harness under the openpi
+//!   protocol with default flags (`--rerun failures` on), the zero policy and a trained one.
+//!
+//! Each counts wait steps plus policy steps, from the first reset after env construction to
+//! the end (for the harness: the run's return, so re-simulations for recordings count).
+//! `--rerun-max` keeps this bench's share of the default 3 recordings per 50-trial task
+//! (rounded up), so recordings weigh on it as on a full suite.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -26,6 +34,11 @@ pub struct Measurement {
     pub env_steps: usize,
     pub seconds: f64,
     pub steps_per_s: f64,
+    /// Harness runs: camera frames rendered per episode (the workers' own count), recordings
+    /// kept, and seconds spent in policy calls.
+    pub frames_per_episode: Option<f64>,
+    pub recordings: Option<usize>,
+    pub policy_seconds: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -34,6 +47,10 @@ struct PlainLoopOutput {
     start: f64,
     end: f64,
 }
+
+const OPENPI_LOOP: &str = "openpi client loop";
+const FLOOR: &str = "physics floor";
+const ZERO: &str = "geopredict-eval zero";
 
 pub fn run(args: &BenchArgs) -> Result<()> {
     let suite = crate::protocol::resolve_suites(&args.suite)?;
@@ -44,6 +61,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if args.episodes < 2 {
         bail!("--episodes must be at least 2 (two processes split them)");
     }
+    let checkpoint = if args.checkpoint.is_absolute() { args.checkpoint.clone() } else { pyenv::project_root().join(&args.checkpoint) };
+    if !checkpoint.join("config.json").is_file() {
+        bail!("--checkpoint {}: no config.json there; pass a GeoPredict or pi0 checkpoint folder", checkpoint.display());
+    }
+    let trained = format!("geopredict-eval {}", checkpoint.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default());
     let python = pyenv::ensure(args.stack)?;
     let out = args.out.clone().unwrap_or_else(|| {
         pyenv::project_root().join("results").join(format!(
@@ -53,49 +75,92 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     });
     std::fs::create_dir_all(&out)?;
     let protocol = crate::protocol::Protocol::load("openpi")?;
+    let trials = protocol.default_trials;
+    let rerun_max = (3 * args.episodes).div_ceil(trials);
     let mut rows = Vec::new();
     for round in 0..args.rounds {
         for processes in [1usize, 2] {
             let inits: Vec<usize> = (0..args.episodes).collect();
             let chunks: Vec<Vec<usize>> = (0..processes).map(|p| inits.iter().copied().filter(|i| i % processes == p).collect()).collect();
-            let (steps, secs) = plain_python(&python, &suite.benchmark, args.task, &chunks, args.steps, protocol.render_size, protocol.wait_steps)?;
-            rows.push(measurement("plain-python", processes, round, steps, secs));
-            eprintln!("{}", describe(rows.last().unwrap()));
-            let (steps, secs) = harness(args, &out.join(format!("harness-r{round}-w{processes}")), processes, protocol.wait_steps as usize)?;
-            rows.push(measurement("geopredict-eval", processes, round, steps, secs));
-            eprintln!("{}", describe(rows.last().unwrap()));
+            for (runner, mode) in [(OPENPI_LOOP, "openpi"), (FLOOR, "floor")] {
+                let (steps, secs) = plain_python(&python, &suite.benchmark, args.task, &chunks, args.steps, protocol.render_size, protocol.wait_steps, mode)?;
+                rows.push(measurement(runner, processes, round, steps, secs));
+                eprintln!("{}", describe(rows.last().unwrap()));
+            }
+            for (runner, policy) in [(ZERO, None), (trained.as_str(), Some(checkpoint.as_path()))] {
+                let dir = out.join(format!("{}-r{round}-w{processes}", if policy.is_some() { "trained" } else { "zero" }));
+                rows.push(harness(args, &dir, processes, protocol.wait_steps as usize, rerun_max, policy, runner, round)?);
+                eprintln!("{}", describe(rows.last().unwrap()));
+            }
         }
     }
     let report = serde_json::json!({
         "machine": machine(),
         "suite": args.suite, "task": args.task, "episodes": args.episodes, "policy_steps": args.steps,
-        "render_size": protocol.render_size, "stack": args.stack.name(),
+        "render_size": protocol.render_size, "stack": args.stack.name(), "rerun_max": rerun_max,
+        "checkpoint": checkpoint,
         "measurements": rows,
     });
     crate::records::write_atomic(&out.join("bench.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
-    println!("| runner | processes | round | env steps | seconds | env-steps/s |\n|---|---:|---:|---:|---:|---:|");
+    println!("{} ({} episodes of {} steps after {} wait steps; recordings: --rerun failures --rerun-max {rerun_max})\n", machine(), args.episodes, args.steps, protocol.wait_steps);
+    println!("| runner | processes | round | env steps | seconds | env-steps/s | ms/step | frames/episode | recordings | policy s |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in &rows {
-        println!("| {} | {} | {} | {} | {:.1} | {:.2} |", r.runner, r.processes, r.round, r.env_steps, r.seconds, r.steps_per_s);
+        let opt = |v: Option<String>| v.unwrap_or_else(|| "-".into());
+        println!(
+            "| {} | {} | {} | {} | {:.1} | {:.2} | {:.1} | {} | {} | {} |",
+            r.runner,
+            r.processes,
+            r.round,
+            r.env_steps,
+            r.seconds,
+            r.steps_per_s,
+            1000.0 / r.steps_per_s,
+            opt(r.frames_per_episode.map(|f| format!("{f:.1}"))),
+            opt(r.recordings.map(|n| n.to_string())),
+            opt(r.policy_seconds.map(|s| format!("{s:.1}")))
+        );
     }
+    println!();
     for processes in [1, 2] {
-        let mean = |runner: &str| {
-            let v: Vec<f64> = rows.iter().filter(|r| r.runner == runner && r.processes == processes).map(|r| r.steps_per_s).collect();
-            v.iter().sum::<f64>() / v.len() as f64
-        };
-        println!("{processes} process(es): geopredict-eval / plain Python = {:.3}", mean("geopredict-eval") / mean("plain-python"));
+        let of = |runner: &str| rows.iter().filter(|r| r.runner == runner && r.processes == processes).collect::<Vec<_>>();
+        let mean = |runner: &str| of(runner).iter().map(|r| r.steps_per_s).sum::<f64>() / of(runner).len() as f64;
+        let (plain, floor) = (mean(OPENPI_LOOP), mean(FLOOR));
+        println!("{processes} process(es): {ZERO} / {OPENPI_LOOP} = {:.2}x; {trained} / {OPENPI_LOOP} = {:.2}x", mean(ZERO) / plain, mean(&trained) / plain);
+        // The floor plus the policy's own time per env step, against the trained run's time per step.
+        let t = of(&trained);
+        let policy_per_step = t.iter().map(|r| r.policy_seconds.unwrap_or(0.0) / r.env_steps as f64).sum::<f64>() / t.len() as f64;
+        let bound = 1.0 / floor + policy_per_step;
+        println!(
+            "{processes} process(es): {trained} at {:.1} ms/step = {:.2}x (physics floor {:.1} ms/step + its policy {:.1} ms/step)",
+            1000.0 / mean(&trained),
+            (1.0 / mean(&trained)) / bound,
+            1000.0 / floor,
+            1000.0 * policy_per_step
+        );
     }
     println!("bench.json: {}", out.join("bench.json").display());
     Ok(())
 }
 
 fn measurement(runner: &str, processes: usize, round: usize, env_steps: usize, seconds: f64) -> Measurement {
-    Measurement { runner: runner.into(), processes, round, env_steps, seconds, steps_per_s: env_steps as f64 / seconds }
+    Measurement {
+        runner: runner.into(),
+        processes,
+        round,
+        env_steps,
+        seconds,
+        steps_per_s: env_steps as f64 / seconds,
+        frames_per_episode: None,
+        recordings: None,
+        policy_seconds: None,
+    }
 }
 
 fn describe(m: &Measurement) -> String {
     format!("{} x{}: {} env steps in {:.1} s = {:.2} steps/s", m.runner, m.processes, m.env_steps, m.seconds, m.steps_per_s)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn plain_python(
     python: &PythonEnv,
     benchmark: &str,
@@ -104,6 +169,7 @@ fn plain_python(
     steps: usize,
     render: usize,
     wait: u32,
+    mode: &str,
 ) -> Result<(usize, f64)> {
     let script = pyenv::project_root().join("envs/python/tools/plain_loop.py");
     let children: Vec<_> = chunks
@@ -111,7 +177,7 @@ fn plain_python(
         .map(|inits| {
             Command::new(python.python())
                 .arg(&script)
-                .args(["--benchmark", benchmark, "--task", &task.to_string(), "--steps", &steps.to_string()])
+                .args(["--benchmark", benchmark, "--task", &task.to_string(), "--steps", &steps.to_string(), "--mode", mode])
                 .args(["--render-size", &render.to_string(), "--wait-steps", &wait.to_string(), "--inits"])
                 .args(inits.iter().map(|i| i.to_string()))
                 .stdout(Stdio::piped())
@@ -135,39 +201,57 @@ fn plain_python(
     Ok((steps, end - start))
 }
 
-fn harness(args: &BenchArgs, out: &Path, workers: usize, wait_steps: usize) -> Result<(usize, f64)> {
+#[allow(clippy::too_many_arguments)]
+fn harness(
+    args: &BenchArgs,
+    out: &Path,
+    workers: usize,
+    wait_steps: usize,
+    rerun_max: usize,
+    checkpoint: Option<&Path>,
+    runner: &str,
+    round: usize,
+) -> Result<Measurement> {
     // The flags a user would type, so the bench runs exactly what the CLI would.
-    let flags = [
+    let mut flags = vec![
         "geopredict-eval".to_string(),
         format!("--suite={}", args.suite),
         format!("--tasks={}", args.task),
         format!("--trials={}", args.episodes),
         format!("--workers={workers}"),
-        "--policy=zero".into(),
         format!("--max-steps={}", args.steps),
         format!("--stack={}", args.stack),
-        "--rerun=off".into(),
-        "--video=off".into(),
+        format!("--rerun-max={rerun_max}"),
         "--max-retries=0".into(),
         format!("--out={}", out.display()),
     ];
+    match checkpoint {
+        Some(c) => flags.extend(["--policy=geopredict".into(), format!("--checkpoint={}", c.display()), "--noise-scale=0".into()]),
+        None => flags.push("--policy=zero".into()),
+    }
     let run_args = crate::cli::Cli::try_parse_from(&flags).context("bench flags")?.run;
     let spec = run_args.lower()?;
     let eval = crate::run::evaluate(&spec, Arc::new(AtomicBool::new(false)), false)?;
+    let end = crate::stamp::unix_now_f64();
     let records = crate::records::read_records(out)?;
     if eval.new_episodes != args.episodes {
         bail!("bench run finished {} of {} episodes", eval.new_episodes, args.episodes);
     }
-    Ok(stepping_span(&records, wait_steps))
+    let (steps, start) = stepping_start(&records, wait_steps);
+    let mut m = measurement(runner, workers, round, steps, end - start);
+    let frames: u64 = records.iter().filter_map(|r| r.frames_rendered).sum();
+    m.frames_per_episode = Some(frames as f64 / records.len() as f64);
+    m.recordings = Some(std::fs::read_dir(out.join(crate::recording::RECORDINGS_DIR)).map(|d| d.count()).unwrap_or(0));
+    m.policy_seconds = Some(eval.policy_seconds);
+    Ok(m)
 }
 
-/// Env steps and seconds from the first episode's first reset (after env construction) to
-/// the last episode's end.
-pub fn stepping_span(records: &[EpisodeRecord], wait_steps: usize) -> (usize, f64) {
+/// Env steps of the run's episodes, and when the first one's reset began (after its env
+/// construction).
+pub fn stepping_start(records: &[EpisodeRecord], wait_steps: usize) -> (usize, f64) {
     let steps = records.iter().map(|r| r.steps + wait_steps).sum();
     let start = records.iter().map(|r| r.started_at + r.env_build_s).fold(f64::INFINITY, f64::min);
-    let end = records.iter().map(|r| r.started_at + r.env_build_s + r.wall_s).fold(0.0, f64::max);
-    (steps, end - start)
+    (steps, start)
 }
 
 fn machine() -> String {

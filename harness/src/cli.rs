@@ -300,6 +300,11 @@ pub struct RunArgs {
     /// together with `geopredict-eval merge`.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<crate::shard::Shard>,
+    /// Render both cameras (with depth) at every step, as robosuite does, instead of only the
+    /// steps whose observation is read (the policy's, a recording's, a dataset's). The same
+    /// records, tables and pixels, about 3x slower: the baseline of `bench` and of the tests.
+    #[arg(long)]
+    pub render_every_step: bool,
 }
 
 #[derive(Debug, Args)]
@@ -375,14 +380,18 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 0)]
     pub task: usize,
     /// Episodes per measurement (init states 0..N-1); split across processes.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 10)]
     pub episodes: usize,
     /// Policy steps per episode (after the 10 wait steps).
-    #[arg(long, default_value_t = 40)]
+    #[arg(long, default_value_t = 60)]
     pub steps: usize,
     /// Rounds; each round runs every configuration once, interleaved.
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
+    /// The trained policy measured beside the zero policy (run with `--noise-scale 0`, as the
+    /// README's main command runs it).
+    #[arg(long, default_value = "checkpoints/geopredict-small-libero-object-3seeds")]
+    pub checkpoint: PathBuf,
     #[arg(long, default_value = "reference")]
     pub stack: Stack,
     /// Where to write bench.json (default: results/bench_<UTC time>).
@@ -428,6 +437,8 @@ pub struct RunSpec {
     /// With `--policy ws://..`.
     pub server: Option<crate::openpi_ws::client::ClientSettings>,
     pub shard: Option<crate::shard::Shard>,
+    /// `--render-every-step`: every frame renders, read or not (never changes a result).
+    pub render_every_step: bool,
     /// `--suite robocasa`: the install and the tasks (then `suites` is empty and `protocol` is
     /// RoboCasa's Human-50, built from `tasks/robocasa.toml`).
     pub robocasa: Option<crate::robocasa::RoboCasaRun>,
@@ -624,6 +635,7 @@ impl RunArgs {
             faults,
             server,
             shard: self.shard,
+            render_every_step: self.render_every_step,
         })
     }
 }

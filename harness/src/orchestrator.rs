@@ -12,16 +12,17 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Result};
 use geopredict_envs::messages::{
-    EnvSpec, ExpertSpec, FixturePose, FromWorker, KitchenEpisode, KitchenSpec, Observation, ResetRequest, StepActions, StepRequest, TaskInfo, ToWorker,
-    WORKER_PROTOCOL_VERSION,
+    EnvSpec, ExpertSpec, FixturePose, FromWorker, KitchenEpisode, KitchenSpec, Observation, Rendering, ResetRequest, StepActions, StepRequest, TaskInfo,
+    ToWorker, WORKER_PROTOCOL_VERSION,
 };
 use geopredict_envs::pyenv::PythonEnv;
-use geopredict_policy::Policy;
+use geopredict_policy::{Policy, PolicyObservation, Predictions};
 use indicatif::{ProgressBar, ProgressStyle};
+use sha2::{Digest, Sha256};
 
 use crate::dataset::DatasetWriter;
 use crate::protocol::{Protocol, Suite};
-use crate::recording::{Recorder, RecorderMsg};
+use crate::recording::{Capture, Recorder, RecorderMsg};
 use crate::records::{EpisodeRecord, FailureKind, KitchenRecord, RunDir};
 use crate::transform::{policy_keypoints, policy_observation};
 use crate::workers::{Event, WorkerPool};
@@ -149,7 +150,7 @@ pub fn plan_episodes(
 }
 
 /// What a worker is sent to start `plan`'s episode under `protocol`.
-pub fn reset_request(protocol: &Protocol, plan: &EpisodePlan, expert: Option<ExpertSpec>) -> ResetRequest {
+pub fn reset_request(protocol: &Protocol, plan: &EpisodePlan, expert: Option<ExpertSpec>, rendering: Rendering) -> ResetRequest {
     ResetRequest {
         env: plan.env.clone(),
         init_state_index: plan.init_state_index,
@@ -159,6 +160,7 @@ pub fn reset_request(protocol: &Protocol, plan: &EpisodePlan, expert: Option<Exp
         wait_action: protocol.wait_action.clone(),
         expert,
         fixtures: plan.fixtures.clone(),
+        rendering,
     }
 }
 
@@ -195,6 +197,49 @@ struct Running {
     keypoint_history: Vec<Vec<[f32; 3]>>,
     /// What a RoboCasa trial's env reported when it started.
     kitchen: Option<KitchenEpisode>,
+    /// How the recordings capture this attempt (live, deferred to a re-simulation, not at all).
+    capture: Capture,
+    /// Camera frames its worker rendered so far.
+    frames_rendered: u64,
+    /// MuJoCo's flattened state after the last step.
+    final_state: Vec<f64>,
+    /// A deferred episode's policy calls, to re-simulate it for its recording.
+    trace: Vec<TracedCall>,
+}
+
+impl Running {
+    /// Every step of this episode is observed and sent back: for its live recording or the dataset.
+    fn observes_each_step(&self, dataset: bool) -> bool {
+        dataset || self.capture == Capture::Live
+    }
+}
+
+/// One policy call of a deferred episode: what it was fed, what it returned and what ran.
+struct TracedCall {
+    /// sha256 of the policy's inputs (images, state, prompt, keypoints, history, cameras, seed).
+    inputs: [u8; 32],
+    noise_seed: u64,
+    /// The chunk (empty for the expert) and what the policy predicted besides.
+    chunk: Vec<Vec<f32>>,
+    predictions: Option<Predictions>,
+    /// The actions executed, as sent to the worker (the expert's: filled in from its reply).
+    actions: Vec<Vec<f64>>,
+    /// The expert's plan phase at each step (expert runs).
+    phases: Vec<String>,
+}
+
+/// A deferred episode that ended as one its recording keeps, re-simulated from its reset with
+/// every frame observed: its worker runs the traced actions, the recorder gets what a live
+/// recording would have had, and the record is written once the replay agrees with it.
+struct Replay {
+    ep: Box<Running>,
+    record: EpisodeRecord,
+    /// The next traced call to run.
+    call: usize,
+    steps: usize,
+    keypoint_history: Vec<Vec<[f32; 3]>>,
+    /// What differed from the episode, if anything.
+    mismatch: Vec<String>,
 }
 
 /// Past policy calls whose keypoints are kept per episode: GeoPredict reads its
@@ -207,6 +252,8 @@ enum Slot {
     Busy(Box<Running>),
     /// Has an observation and waits for the policy.
     NeedsActions(Box<Running>, Box<Observation>),
+    /// Re-simulates a finished episode for its recording.
+    Replaying(Box<Replay>),
 }
 
 /// The orchestrator's view of one worker slot.
@@ -240,6 +287,8 @@ pub struct RunOutcome {
     pub new_records: Vec<EpisodeRecord>,
     pub interrupted: bool,
     pub packages: std::collections::BTreeMap<String, String>,
+    /// Wall seconds spent in the policy's batched calls (the bench's inference share).
+    pub policy_seconds: f64,
 }
 
 /// Who chooses the actions.
@@ -296,6 +345,9 @@ pub struct Orchestrator<'a> {
     pub dataset: Option<&'a mut DatasetWriter>,
     pub next_rec_id: std::cell::Cell<u64>,
     pub faults: FaultPolicy,
+    /// Render every step, read or not, as robosuite does by default (`--render-every-step`):
+    /// the same results, slower; the bench's and the equality tests' baseline.
+    pub render_every_step: bool,
 }
 
 impl Orchestrator<'_> {
@@ -312,7 +364,7 @@ impl Orchestrator<'_> {
             .collect();
         let previous_successes = run_dir.previous.iter().filter(|r| r.success).count();
         let bar = self.progress_bar(total, total - queue.len(), previous_successes);
-        let out = RunOutcome { new_records: Vec::new(), interrupted: false, packages: Default::default() };
+        let out = RunOutcome { new_records: Vec::new(), interrupted: false, packages: Default::default(), policy_seconds: 0.0 };
         let mut book = Book { run_dir, bar, out, queue };
         if book.queue.is_empty() {
             book.bar.finish_and_clear();
@@ -409,17 +461,24 @@ impl Orchestrator<'_> {
                 w.start_failures = 0;
                 Slot::Idle
             }
-            (Slot::Busy(ep), FromWorker::EpisodeStarted(s)) if ep.plan.kitchen.is_none() => self.started(ep, s.task, s.obs, s.env_build_s.unwrap_or(0.0)),
+            (Slot::Busy(ep), FromWorker::EpisodeStarted(s)) if ep.plan.kitchen.is_none() => {
+                self.started(ep, s.task, s.obs, s.env_build_s.unwrap_or(0.0), s.frames_rendered)
+            }
             (Slot::Busy(mut ep), FromWorker::KitchenStarted(s)) if ep.plan.kitchen.is_some() => {
                 let name = ep.plan.kitchen.as_ref().map(|k| k.task.clone()).unwrap_or_default();
                 let task = TaskInfo { name, instruction: s.episode.lang.clone(), num_init_states: 0 };
                 ep.kitchen = Some(s.episode);
-                self.started(ep, task, s.obs, s.env_build_s)
+                self.started(ep, task, s.obs, s.env_build_s, 0)
             }
             (Slot::Busy(mut ep), FromWorker::Stepped(s)) => {
                 if !s.expert.is_empty() {
                     ep.sent = s.expert.iter().map(|e| e.executed.map(|v| v as f32).to_vec()).collect();
+                    if let Some(call) = ep.trace.last_mut().filter(|_| ep.capture == Capture::Deferred) {
+                        call.actions = s.expert.iter().map(|e| e.executed.to_vec()).collect();
+                        call.phases = s.expert.iter().map(|e| e.phase.clone()).collect();
+                    }
                 }
+                ep.frames_rendered += s.frames_rendered;
                 // The observations after steps 1..n-1 of the request, then after step n.
                 for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
                     let executed = ep.sent.get(i).cloned();
@@ -428,7 +487,7 @@ impl Orchestrator<'_> {
                         let label = s.expert.get(i).map(|e| e.label.map(|v| v as f32)).unwrap_or(action);
                         d.step(ep.rec_id, action, label, obs);
                     }
-                    if let Some(r) = self.recorder {
+                    if let Some(r) = self.recorder.filter(|_| ep.capture == Capture::Live) {
                         let sim_step = (ep.steps + i + 1) as i64;
                         let phase = s.expert.get(i).map(|e| e.phase.clone());
                         r.send(RecorderMsg::Step { id: ep.rec_id, sim_step, obs: Box::new(obs.clone()), executed, phase });
@@ -436,16 +495,26 @@ impl Orchestrator<'_> {
                 }
                 ep.steps += s.steps_run as usize;
                 ep.last_eef = s.obs.eef_pos;
+                ep.final_state = s.obs.sim_state.clone();
                 if s.done || ep.steps >= ep.plan.max_steps {
                     let rec = self.record(&ep, s.done, None);
                     w.episodes += 1;
-                    self.finish(book, rec, ep.rec_id)?;
-                    Slot::Idle
+                    let p = &ep.plan;
+                    let replay = ep.capture == Capture::Deferred
+                        && self.recorder.is_some_and(|r| r.keeps_finished(&p.suite, p.env.task_index, p.init_state_index, rec.success));
+                    if replay {
+                        self.start_replay(pool, w, worker, ep, rec)
+                    } else {
+                        self.finish(book, rec, ep.rec_id)?;
+                        Slot::Idle
+                    }
                 } else {
                     Slot::NeedsActions(ep, Box::new(s.obs))
                 }
             }
-            (slot @ Slot::Busy(_), FromWorker::Failed { message }) => {
+            (Slot::Replaying(r), FromWorker::EpisodeStarted(s)) => self.replay_started(pool, w, worker, r, &s.obs),
+            (Slot::Replaying(r), FromWorker::Stepped(s)) => self.replay_stepped(pool, w, worker, book, r, s)?,
+            (slot @ (Slot::Busy(_) | Slot::Replaying(_)), FromWorker::Failed { message }) => {
                 // A Python exception may leave the interpreter or MuJoCo half-broken: the rerun
                 // gets a fresh process.
                 w.slot = slot;
@@ -459,10 +528,12 @@ impl Orchestrator<'_> {
 
     /// An episode's env is ready: its first observation goes to recordings and the dataset,
     /// and the episode waits for its first actions.
-    fn started(&mut self, mut ep: Box<Running>, task: TaskInfo, obs: Observation, env_build_s: f64) -> Slot {
+    fn started(&mut self, mut ep: Box<Running>, task: TaskInfo, obs: Observation, env_build_s: f64, frames_rendered: u64) -> Slot {
         ep.env_build_s = env_build_s;
         ep.last_eef = obs.eef_pos;
-        if let Some(r) = self.recorder {
+        ep.final_state = obs.sim_state.clone();
+        ep.frames_rendered += frames_rendered;
+        if let Some(r) = self.recorder.filter(|_| ep.capture == Capture::Live) {
             r.send(RecorderMsg::Start {
                 id: ep.rec_id,
                 suite: ep.plan.suite.clone(),
@@ -485,6 +556,16 @@ impl Orchestrator<'_> {
         let message = format!("{reason} (log: {})", pool.log_path(id).display());
         match std::mem::replace(&mut w.slot, Slot::Starting) {
             Slot::Busy(ep) | Slot::NeedsActions(ep, _) => self.infra_failure(book, *ep, &message)?,
+            Slot::Replaying(r) => {
+                // The episode itself finished: its record stands, without the recording.
+                if let Some(rec) = self.recorder {
+                    rec.send(RecorderMsg::Discard { id: r.ep.rec_id });
+                }
+                let mut record = r.record;
+                record.recording_mismatch = Some(format!("the re-simulation for its recording failed: {}", message.lines().last().unwrap_or(&message)));
+                report(&book.bar, format!("no recording of {} task {} init state {}: its re-simulation failed", r.ep.plan.env.benchmark, r.ep.plan.env.task_index, r.ep.plan.init_state_index));
+                self.finish(book, record, r.ep.rec_id)?;
+            }
             Slot::Starting => {
                 w.start_failures += 1;
                 if w.start_failures >= MAX_START_FAILURES {
@@ -508,9 +589,18 @@ impl Orchestrator<'_> {
             Actor::Labelled(_, Labeller { expert: e, .. }) => Some(spec(e, true)),
             Actor::Policy(_) => None,
         };
+        // A LIBERO worker renders only what is read and re-simulates exactly, so an episode
+        // whose recording depends on its outcome runs fast and is replayed if kept.
+        let deferrable = plan.kitchen.is_none() && self.dataset.is_none() && !self.render_every_step;
+        let capture = match self.recorder {
+            Some(r) => r.capture(&plan.suite, plan.env.task_index, plan.init_state_index, deferrable),
+            None => Capture::None,
+        };
+        let observe_each_step = self.dataset.is_some() || capture == Capture::Live;
+        let rendering = Rendering { depth: observe_each_step, every_step: self.render_every_step };
         match &plan.kitchen {
             Some(k) => pool.send(id, &ToWorker::StartKitchen(k.spec.clone())),
-            None => pool.send(id, &ToWorker::Reset(reset_request(self.protocol, &plan, expert))),
+            None => pool.send(id, &ToWorker::Reset(reset_request(self.protocol, &plan, expert, rendering))),
         }
         let rec_id = self.next_rec_id.get();
         self.next_rec_id.set(rec_id + 1);
@@ -528,6 +618,10 @@ impl Orchestrator<'_> {
             sent: Vec::new(),
             keypoint_history: Vec::new(),
             kitchen: None,
+            capture,
+            frames_rendered: 0,
+            final_state: Vec::new(),
+            trace: Vec::new(),
         }
     }
 
@@ -536,13 +630,13 @@ impl Orchestrator<'_> {
     fn serve_policy(&mut self, pool: &mut WorkerPool, workers: &mut [WorkerState], book: &mut Book) -> Result<()> {
         let mut waiting: Vec<usize> = (0..workers.len()).filter(|&i| matches!(workers[i].slot, Slot::NeedsActions(..))).collect();
         let step_timeout = self.faults.step_timeout;
-        let observe_each_step = self.recorder.is_some() || self.dataset.is_some();
+        let (dataset, every_step) = (self.dataset.is_some(), self.render_every_step);
         let (policy, labelled) = match &mut self.actor {
             Actor::Policy(p) => (&mut **p, None),
             Actor::Labelled(p, l) => (&mut **p, Some(l.expert_share)),
             Actor::Expert(_) => {
                 for i in waiting {
-                    expert_call(self.protocol, self.recorder, pool, &mut workers[i], i, observe_each_step, step_timeout);
+                    expert_call(self.protocol, self.recorder, pool, &mut workers[i], i, (dataset, every_step), step_timeout);
                 }
                 return Ok(());
             }
@@ -555,7 +649,7 @@ impl Orchestrator<'_> {
                 if !expert_turn(&ep.plan, ep.replans, share) {
                     return true;
                 }
-                expert_call(protocol, recorder, pool, &mut workers[i], i, observe_each_step, step_timeout);
+                expert_call(protocol, recorder, pool, &mut workers[i], i, (dataset, every_step), step_timeout);
                 false
             });
             if waiting.is_empty() {
@@ -570,7 +664,10 @@ impl Orchestrator<'_> {
                 policy_observation(self.protocol, obs, prompt, noise_seed(&ep.plan, ep.replans), &ep.keypoint_history)
             })
             .collect();
-        let outputs = match policy.infer(&batch) {
+        let t = Instant::now();
+        let inferred = policy.infer(&batch);
+        book.out.policy_seconds += t.elapsed().as_secs_f64();
+        let outputs = match inferred {
             Ok(o) => o,
             Err(e) => {
                 // The workers are fine and wait for actions: the episodes restart on them.
@@ -591,12 +688,18 @@ impl Orchestrator<'_> {
             if n == 0 || output.actions.iter().take(n).any(|a| a.len() != 7) {
                 bail!("policy {} returned a chunk that is not [horizon >= 1][7]", policy.name());
             }
-            let actions = output.actions[..n].iter().map(|a| a.iter().map(|&x| x as f64).collect()).collect();
+            let actions: Vec<Vec<f64>> = output.actions[..n].iter().map(|a| a.iter().map(|&x| x as f64).collect()).collect();
+            if ep.capture == Capture::Deferred {
+                let (inputs, noise_seed, chunk, predictions) = (inputs_digest(&batch[k]), batch[k].noise_seed, output.actions.clone(), output.predictions.clone());
+                ep.trace.push(TracedCall { inputs, noise_seed, chunk, predictions, actions: actions.clone(), phases: Vec::new() });
+            }
+            let observe_each_step = ep.observes_each_step(dataset);
+            let rendering = Rendering { depth: observe_each_step, every_step };
             let actions = if labelled.is_some() { StepActions::Labelled(actions) } else { StepActions::Given(actions) };
-            pool.send(i, &ToWorker::Step(StepRequest { actions, observe_each_step }));
+            pool.send(i, &ToWorker::Step(StepRequest { actions, observe_each_step, rendering }));
             workers[i].expect("a step request", step_timeout);
             ep.sent = output.actions[..n].to_vec();
-            if let Some(r) = self.recorder {
+            if let Some(r) = self.recorder.filter(|_| ep.capture == Capture::Live) {
                 r.send(RecorderMsg::Replan {
                     id: ep.rec_id,
                     replan: ep.replans as i64,
@@ -611,6 +714,90 @@ impl Orchestrator<'_> {
             workers[i].slot = Slot::Busy(ep);
         }
         Ok(())
+    }
+
+    /// A deferred episode ended as one its recording keeps: its worker starts it again, every
+    /// frame observed with depth, and its record waits for the replay.
+    fn start_replay(&self, pool: &mut WorkerPool, w: &mut WorkerState, id: usize, ep: Box<Running>, record: EpisodeRecord) -> Slot {
+        pool.send(id, &ToWorker::Reset(reset_request(self.protocol, &ep.plan, None, Rendering::RGBD)));
+        w.expect("a recording's reset", self.faults.reset_timeout);
+        Slot::Replaying(Box::new(Replay { ep, record, call: 0, steps: 0, keypoint_history: Vec::new(), mismatch: Vec::new() }))
+    }
+
+    fn replay_started(&self, pool: &mut WorkerPool, w: &mut WorkerState, id: usize, r: Box<Replay>, obs: &Observation) -> Slot {
+        if let Some(rec) = self.recorder {
+            let (ep, task) = (&r.ep, r.ep.task.as_ref().expect("a finished episode has its task"));
+            rec.send(RecorderMsg::Start {
+                id: ep.rec_id,
+                suite: ep.plan.suite.clone(),
+                task_index: ep.plan.env.task_index,
+                init_state_index: ep.plan.init_state_index,
+                description: describe_episode(&ep.plan, task, None),
+            });
+            rec.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(obs.clone()), executed: None, phase: None });
+        }
+        self.replay_call(pool, w, id, r, obs)
+    }
+
+    /// Replays the next traced call from `obs`: the policy's inputs made again (and checked
+    /// against the episode's), the call's chunk and predictions to the recording, its actions
+    /// to the worker.
+    fn replay_call(&self, pool: &mut WorkerPool, w: &mut WorkerState, id: usize, mut r: Box<Replay>, obs: &Observation) -> Slot {
+        let k = r.call;
+        let call = &r.ep.trace[k];
+        let prompt = r.ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
+        let input = policy_observation(self.protocol, obs, prompt, call.noise_seed, &r.keypoint_history);
+        let same_inputs = inputs_digest(&input) == call.inputs;
+        if let Some(rec) = self.recorder {
+            rec.send(RecorderMsg::Replan {
+                id: r.ep.rec_id,
+                replan: k as i64,
+                sim_step: r.steps as i64,
+                chunk: call.chunk.clone(),
+                inputs: input.images,
+                predictions: call.predictions.clone().map(Box::new),
+            });
+        }
+        let request = StepRequest { actions: StepActions::Given(call.actions.clone()), observe_each_step: true, rendering: Rendering::RGBD };
+        if !same_inputs && r.mismatch.is_empty() {
+            r.mismatch.push(format!("the policy's inputs at call {k} (step {}) differ from the episode's", r.steps));
+        }
+        push_history(&mut r.keypoint_history, input.keypoints);
+        pool.send(id, &ToWorker::Step(request));
+        w.expect("a recording's step request", self.faults.step_timeout);
+        Slot::Replaying(r)
+    }
+
+    /// A replayed call's steps go to the recording; after the last one the replay is checked
+    /// against the episode (steps, outcome, final MuJoCo state) and the record is written.
+    fn replay_stepped(&mut self, pool: &mut WorkerPool, w: &mut WorkerState, id: usize, book: &mut Book, mut r: Box<Replay>, s: geopredict_envs::messages::Stepped) -> Result<Slot> {
+        let call = &r.ep.trace[r.call];
+        if let Some(rec) = self.recorder {
+            for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
+                let executed = call.actions.get(i).map(|a| a.iter().map(|&v| v as f32).collect());
+                let phase = call.phases.get(i).cloned();
+                rec.send(RecorderMsg::Step { id: r.ep.rec_id, sim_step: (r.steps + i + 1) as i64, obs: Box::new(obs.clone()), executed, phase });
+            }
+        }
+        r.steps += s.steps_run as usize;
+        r.call += 1;
+        if !s.done && r.call < r.ep.trace.len() {
+            return Ok(self.replay_call(pool, w, id, r, &s.obs));
+        }
+        let Replay { ep, mut record, steps, mut mismatch, .. } = *r;
+        if steps != record.steps || s.done != record.success {
+            mismatch.push(format!("it ran {steps} steps (done: {}) where the episode ran {} (success: {})", s.done, record.steps, record.success));
+        }
+        if s.obs.sim_state != ep.final_state {
+            mismatch.push("its final MuJoCo state differs from the episode's".into());
+        }
+        if !mismatch.is_empty() {
+            let why = format!("the recording's re-simulation did not reproduce the episode: {}", mismatch.join("; "));
+            report(&book.bar, format!("{} task {} init state {}: {why}", ep.plan.env.benchmark, ep.plan.env.task_index, ep.plan.init_state_index));
+            record.recording_mismatch = Some(why);
+        }
+        self.finish(book, record, ep.rec_id)?;
+        Ok(Slot::Idle)
     }
 
     fn record(&self, ep: &Running, success: bool, error: Option<String>) -> EpisodeRecord {
@@ -641,6 +828,9 @@ impl Orchestrator<'_> {
             protocol: self.protocol.name.clone(),
             protocol_hash: self.protocol_hash.clone(),
             kitchen: ep.plan.kitchen.as_ref().map(|k| KitchenRecord::new(&k.spec, ep.kitchen.as_ref())),
+            frames_rendered: ep.plan.kitchen.is_none().then_some(ep.frames_rendered),
+            final_state_sha256: (!ep.final_state.is_empty()).then(|| state_sha256(&ep.final_state)),
+            recording_mismatch: None,
         }
     }
 
@@ -731,20 +921,64 @@ fn report(bar: &ProgressBar, line: String) {
 /// Lets worker `i`'s expert act for one call of its waiting episode: the step request, the
 /// call logged to the recording (its inputs, no chunk), and the call's keypoints in the
 /// history, as they would be had the policy acted (a labelled run's policy reads them).
-fn expert_call(protocol: &Protocol, recorder: Option<&Recorder>, pool: &mut WorkerPool, w: &mut WorkerState, i: usize, observe_each_step: bool, step_timeout: Duration) {
+/// `(dataset, every_step)`: a dataset is being written; every frame renders.
+fn expert_call(
+    protocol: &Protocol,
+    recorder: Option<&Recorder>,
+    pool: &mut WorkerPool,
+    w: &mut WorkerState,
+    i: usize,
+    (dataset, every_step): (bool, bool),
+    step_timeout: Duration,
+) {
     let Slot::NeedsActions(mut ep, obs) = std::mem::replace(&mut w.slot, Slot::Idle) else { unreachable!("expert call for a worker that waits for nothing") };
     let steps = protocol.replan_steps.min(ep.plan.max_steps - ep.steps) as u32;
-    pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step }));
+    let observe_each_step = ep.observes_each_step(dataset);
+    let rendering = Rendering { depth: observe_each_step, every_step };
+    pool.send(i, &ToWorker::Step(StepRequest { actions: StepActions::Expert { steps }, observe_each_step, rendering }));
     w.expect("a step request", step_timeout);
-    if let Some(r) = recorder {
+    if recorder.is_some() && ep.capture != Capture::None {
         let prompt = ep.task.as_ref().map(|t| t.instruction.as_str()).unwrap_or("");
         let input = policy_observation(protocol, &obs, prompt, 0, &ep.keypoint_history);
-        let (id, replan, sim_step) = (ep.rec_id, ep.replans as i64, ep.steps as i64);
-        r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
+        if ep.capture == Capture::Deferred {
+            // The actions and phases come with the worker's reply.
+            let call = TracedCall { inputs: inputs_digest(&input), noise_seed: 0, chunk: Vec::new(), predictions: None, actions: Vec::new(), phases: Vec::new() };
+            ep.trace.push(call);
+        } else if let Some(r) = recorder {
+            let (id, replan, sim_step) = (ep.rec_id, ep.replans as i64, ep.steps as i64);
+            r.send(RecorderMsg::Replan { id, replan, sim_step, chunk: Vec::new(), inputs: input.images, predictions: None });
+        }
     }
     push_history(&mut ep.keypoint_history, policy_keypoints(&obs));
     ep.replans += 1;
     w.slot = Slot::Busy(ep);
+}
+
+/// sha256 of everything a policy is fed at one call: two calls that agree here saw the same
+/// pixels, state, prompt, keypoints, history, cameras and noise seed.
+fn inputs_digest(o: &PolicyObservation) -> [u8; 32] {
+    let mut h = Sha256::new();
+    for img in &o.images {
+        h.update(img.key.as_bytes());
+        h.update([img.height as u64, img.width as u64].map(u64::to_le_bytes).concat());
+        h.update(&img.rgb);
+    }
+    h.update(o.prompt.as_bytes());
+    let floats = o.state.iter().chain(o.keypoints.iter().chain(o.keypoint_history.iter().flatten()).flatten());
+    for c in &o.cameras {
+        h.update(c.name.as_bytes());
+        let geometry = c.intrinsics.iter().flatten().chain(c.cam_to_world.iter().flatten());
+        h.update(geometry.flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>());
+    }
+    h.update(floats.flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>());
+    h.update(o.noise_seed.to_le_bytes());
+    h.finalize().into()
+}
+
+/// Hex sha256 of a flattened MuJoCo state's little-endian bytes.
+fn state_sha256(state: &[f64]) -> String {
+    let bytes: Vec<u8> = state.iter().flat_map(|v| v.to_le_bytes()).collect();
+    Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Appends one policy call's keypoints to an episode's history, keeping the newest.
@@ -832,7 +1066,7 @@ mod tests {
         let plan = plan_episodes(&openpi, &resolve_suites("libero-goal").unwrap(), Some(&[2]), 3..5, None).unwrap();
         for e in &plan {
             assert_eq!(e.fixtures, table.poses(2, e.init_state_index).unwrap());
-            assert_eq!(reset_request(&openpi, e, None).fixtures, e.fixtures);
+            assert_eq!(reset_request(&openpi, e, None, Rendering::RGB).fixtures, e.fixtures);
         }
         assert_ne!(plan[0].fixtures, plan[1].fixtures, "libero_goal's fixtures move between episodes");
         let fresh = plan_episodes(&Protocol::load("openpi-fresh").unwrap(), &resolve_suites("libero-goal").unwrap(), Some(&[2]), 3..5, None).unwrap();

@@ -150,7 +150,7 @@ fn settle_all(plan: Vec<EpisodePlan>, protocol: &Protocol, stack: Stack, workers
                 for w in 0..workers {
                     if current[w].is_none() {
                         if let Some(e) = queues[w].pop_front() {
-                            pool.send(w, &ToWorker::Reset(reset_request(protocol, &e, None)));
+                            pool.send(w, &ToWorker::Reset(reset_request(protocol, &e, None, geopredict_envs::messages::Rendering::RGB)));
                             current[w] = Some(e);
                         }
                     }

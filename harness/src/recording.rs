@@ -6,6 +6,10 @@
 //! qualify, so the kept set does not depend on worker count, order or resumes, and an episode
 //! that cannot make the set is not recorded at all.
 //!
+//! Whether an episode is kept may be known only at its end (`failures`): such an episode runs
+//! at the fast rate, rendering only what its policy reads, and the orchestrator re-simulates
+//! it with every frame observed when it ends as one the set keeps ([`Capture::Deferred`]).
+//!
 //! Entity tree of one recording (timelines `sim_step`, the policy steps after the wait steps,
 //! and `replan`, the index of the policy call):
 //!
@@ -32,6 +36,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::collections::BTreeSet;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 
 use anyhow::{Context, Result};
@@ -160,6 +165,26 @@ impl Budget {
     }
 }
 
+/// The per-task sets of both kinds of file, shared by the recorder thread (which keeps and
+/// deletes files) and the orchestrator (which asks whether an episode could still make one).
+struct Budgets {
+    rrd: Budget,
+    video: Budget,
+}
+
+/// How an episode is captured for the recordings and videos.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Capture {
+    /// No file or stream can keep it: it runs at the fast rate and nothing is sent.
+    None,
+    /// Recorded as it runs, every step observed: a viewer stream, `all`, a RoboCasa trial,
+    /// `--render-every-step`.
+    Live,
+    /// Runs at the fast rate keeping its actions, and is re-simulated with every frame observed
+    /// if it ends as one the set keeps (`failures`).
+    Deferred,
+}
+
 /// What the recorder thread is told. Episodes are told apart by an id the orchestrator picks.
 pub enum RecorderMsg {
     /// Files are named by [`episode_file_stem`] of these.
@@ -176,6 +201,8 @@ pub enum RecorderMsg {
 pub struct Recorder {
     tx: SyncSender<RecorderMsg>,
     thread: JoinHandle<Result<()>>,
+    cfg: RecordingConfig,
+    budgets: Arc<Mutex<Budgets>>,
 }
 
 impl Recorder {
@@ -186,10 +213,46 @@ impl Recorder {
                 std::fs::create_dir_all(run_dir.join(dir))?;
             }
         }
+        // A viewer gets every episode; files are budgeted.
+        let rrd_max = if cfg.connect.is_some() { None } else { cfg.rerun_max };
+        let budgets = Arc::new(Mutex::new(Budgets {
+            rrd: Budget::new(rrd_max, run_dir.join(RECORDINGS_DIR), ".rrd"),
+            video: Budget::new(cfg.video_max, run_dir.join(VIDEOS_DIR), ".mp4"),
+        }));
         let (tx, rx) = sync_channel(QUEUE_CAPACITY);
         let run_dir = run_dir.to_path_buf();
-        let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || record_loop(&cfg, &run_dir, rx))?;
-        Ok(Self { tx, thread })
+        let (thread_cfg, thread_budgets) = (cfg.clone(), budgets.clone());
+        let thread = std::thread::Builder::new().name("recorder".into()).spawn(move || record_loop(&thread_cfg, &run_dir, &thread_budgets, rx))?;
+        Ok(Self { tx, thread, cfg, budgets })
+    }
+
+    /// How an episode starting now is captured. `deferrable`: its worker can re-simulate it
+    /// exactly (a LIBERO env rendering only what is read); otherwise a keepable episode is
+    /// recorded live. The budget may shrink before the episode ends (a lower init state kept
+    /// meanwhile), never grow, so an episode told `None` could not have been kept.
+    pub fn capture(&self, suite: &str, task_index: usize, init_state_index: usize, deferrable: bool) -> Capture {
+        let task = task_file_prefix(suite, task_index);
+        let b = self.budgets.lock().expect("recording budgets");
+        let rrd = self.cfg.rerun != KeepRecordings::Off && b.rrd.may_keep(&task, init_state_index);
+        let video = self.cfg.video != KeepRecordings::Off && b.video.may_keep(&task, init_state_index);
+        if !rrd && !video {
+            return Capture::None;
+        }
+        let known_now = (rrd && (self.cfg.rerun == KeepRecordings::All || self.cfg.connect.is_some())) || (video && self.cfg.video == KeepRecordings::All);
+        if known_now || !deferrable {
+            Capture::Live
+        } else {
+            Capture::Deferred
+        }
+    }
+
+    /// Whether a finished episode of this outcome would be kept (a deferred one is then
+    /// re-simulated for its recording).
+    pub fn keeps_finished(&self, suite: &str, task_index: usize, init_state_index: usize, success: bool) -> bool {
+        let task = task_file_prefix(suite, task_index);
+        let b = self.budgets.lock().expect("recording budgets");
+        (keeps(self.cfg.rerun, success) && b.rrd.may_keep(&task, init_state_index))
+            || (keeps(self.cfg.video, success) && b.video.may_keep(&task, init_state_index))
     }
 
     pub fn send(&self, msg: RecorderMsg) {
@@ -231,17 +294,17 @@ struct Video {
     height: usize,
 }
 
-fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>) -> Result<()> {
+fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, rx: Receiver<RecorderMsg>) -> Result<()> {
     let mut open: HashMap<u64, Open> = HashMap::new();
-    // A viewer gets every episode; files are budgeted.
-    let rrd_max = if cfg.connect.is_some() { None } else { cfg.rerun_max };
-    let mut rrd_budget = Budget::new(rrd_max, run_dir.join(RECORDINGS_DIR), ".rrd");
-    let mut video_budget = Budget::new(cfg.video_max, run_dir.join(VIDEOS_DIR), ".mp4");
     for msg in rx {
         match msg {
             RecorderMsg::Start { id, suite, task_index, init_state_index, description } => {
                 let (task, stem) = (task_file_prefix(&suite, task_index), episode_file_stem(&suite, task_index, init_state_index));
-                let rrd = if cfg.rerun == KeepRecordings::Off || !rrd_budget.may_keep(&task, init_state_index) {
+                let (rrd_may, video_may) = {
+                    let b = budgets.lock().expect("recording budgets");
+                    (b.rrd.may_keep(&task, init_state_index), b.video.may_keep(&task, init_state_index))
+                };
+                let rrd = if cfg.rerun == KeepRecordings::Off || !rrd_may {
                     None
                 } else {
                     let builder = rerun::RecordingStreamBuilder::new("geopredict-eval").recording_name(stem.as_str());
@@ -261,7 +324,7 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                     rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description))?;
                     Some(Rrd { rec, files, trajectories: vec![Vec::new(); 8], replan: 0, last_depth: HashMap::new() })
                 };
-                let video = (cfg.video != KeepRecordings::Off && video_budget.may_keep(&task, init_state_index))
+                let video = (cfg.video != KeepRecordings::Off && video_may)
                     .then(|| Video::pending(run_dir.join(VIDEOS_DIR).join(format!("{stem}.mp4"))));
                 if rrd.is_some() || video.is_some() {
                     open.insert(id, Open { task, init: init_state_index, rrd, video });
@@ -316,11 +379,12 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, rx: Receiver<RecorderMsg>)
                     let keep_video = o.video.is_some() && keeps(cfg.video, success);
                     let (task, init) = (o.task.clone(), o.init);
                     close(o, keep_rrd, keep_video)?;
+                    let mut b = budgets.lock().expect("recording budgets");
                     if keep_rrd && cfg.connect.is_none() {
-                        rrd_budget.keep(&task, init)?;
+                        b.rrd.keep(&task, init)?;
                     }
                     if keep_video {
-                        video_budget.keep(&task, init)?;
+                        b.video.keep(&task, init)?;
                     }
                 }
             }
@@ -526,5 +590,45 @@ mod tests {
         assert_eq!(parse_keep_max("all"), Ok(KeepMax(None)));
         assert_eq!(parse_keep_max("5"), Ok(KeepMax(Some(5))));
         assert!(parse_keep_max("many").is_err());
+    }
+
+    fn recorder(dir: &Path, rerun: KeepRecordings, video: KeepRecordings, connect: Option<&str>) -> Recorder {
+        let cfg = RecordingConfig { rerun, video, python: "python3".into(), connect: connect.map(str::to_string), rerun_max: Some(2), video_max: Some(2) };
+        Recorder::spawn(cfg, dir).unwrap()
+    }
+
+    #[test]
+    fn an_episode_is_recorded_live_only_when_its_keeping_is_known_at_its_start() {
+        use KeepRecordings::{All, Failures, Off};
+        let dir = tempfile::tempdir().unwrap();
+        let cases = [
+            // (rerun, video, deferrable) -> capture of a task with room in its budget
+            (Off, Off, true, Capture::None),
+            (Failures, Off, true, Capture::Deferred),
+            (Failures, Off, false, Capture::Live),
+            (All, Off, true, Capture::Live),
+            (Off, Failures, true, Capture::Deferred),
+            (Failures, All, true, Capture::Live),
+        ];
+        for (rerun, video, deferrable, want) in cases {
+            let r = recorder(dir.path(), rerun, video, None);
+            assert_eq!(r.capture("s", 0, 5, deferrable), want, "{rerun:?} {video:?} deferrable {deferrable}");
+            r.close().unwrap();
+        }
+        // A viewer stream shows episodes as they run.
+        let r = recorder(dir.path(), Failures, Off, Some("rerun+http://127.0.0.1:1/proxy"));
+        assert_eq!(r.capture("s", 0, 5, true), Capture::Live);
+        r.close().unwrap();
+        // A task whose budget holds two lower init states can keep nothing more: fast, unrecorded.
+        for init in [1, 2] {
+            std::fs::write(dir.path().join(RECORDINGS_DIR).join(format!("{}.rrd", episode_file_stem("s", 0, init))), b"x").unwrap();
+        }
+        let r = recorder(dir.path(), Failures, Off, None);
+        assert_eq!(r.capture("s", 0, 5, true), Capture::None);
+        assert_eq!(r.capture("s", 0, 0, true), Capture::Deferred, "a lower init state still makes the set");
+        assert_eq!(r.capture("s", 1, 5, true), Capture::Deferred, "another task has its own budget");
+        assert!(r.keeps_finished("s", 0, 0, false) && !r.keeps_finished("s", 0, 0, true), "failures only");
+        assert!(!r.keeps_finished("s", 0, 5, false), "over the budget");
+        r.close().unwrap();
     }
 }

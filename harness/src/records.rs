@@ -52,6 +52,19 @@ pub struct EpisodeRecord {
     /// A RoboCasa trial: which kitchen, objects and version it ran (absent for LIBERO).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub kitchen: Option<KitchenRecord>,
+    /// Camera frames the episode's worker rendered (one per camera per rendered step, by the
+    /// worker's own count; a re-simulation for its recording not included). Absent for
+    /// RoboCasa, whose envs render every step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frames_rendered: Option<u64>,
+    /// sha256 of MuJoCo's flattened state (time, qpos, qvel as little-endian f64) at the end:
+    /// two runs of an episode that agree here took the same trajectory, bit for bit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_state_sha256: Option<String>,
+    /// The episode's recording was re-simulated from its actions and did not reproduce it
+    /// (steps, outcome, final state or policy inputs): what differed. Absent when it did.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recording_mismatch: Option<String>,
 }
 
 /// What a RoboCasa episode ran in: the version and task class, the scene the trial fixed and
@@ -429,6 +442,9 @@ pub(crate) mod tests {
             protocol: "openpi".into(),
             protocol_hash: "abc".into(),
             kitchen: None,
+            frames_rendered: None,
+            final_state_sha256: None,
+            recording_mismatch: None,
         }
     }
 

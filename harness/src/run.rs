@@ -29,6 +29,8 @@ pub struct Evaluation {
     pub all_infra: Option<String>,
     /// `record`: the dataset as it stands after this run.
     pub dataset: Option<DatasetInfo>,
+    /// Wall seconds this run spent in policy calls.
+    pub policy_seconds: f64,
 }
 
 /// The run's policy, and for a remote one the checkpoint hash its server announces
@@ -189,7 +191,20 @@ pub fn evaluate(spec: &RunSpec, interrupted: Arc<AtomicBool>, show_progress: boo
 }
 
 /// [`evaluate`] of a given plan (what [`plan`] makes of `spec`, or a part of it).
-pub fn evaluate_plan(spec: &RunSpec, mut plan: Vec<EpisodePlan>, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
+pub fn evaluate_plan(spec: &RunSpec, plan: Vec<EpisodePlan>, interrupted: Arc<AtomicBool>, show_progress: bool) -> Result<Evaluation> {
+    evaluate_plan_with(spec, plan, None, interrupted, show_progress)
+}
+
+/// [`evaluate_plan`] with a policy the caller made (for a program that embeds the harness:
+/// its own [`Policy`], or one of [`make_policy`]'s wrapped), with the checkpoint hash a
+/// served policy announced; `None` makes the spec's own.
+pub fn evaluate_plan_with(
+    spec: &RunSpec,
+    mut plan: Vec<EpisodePlan>,
+    policy: Option<(Box<dyn Policy>, Option<String>)>,
+    interrupted: Arc<AtomicBool>,
+    show_progress: bool,
+) -> Result<Evaluation> {
     let shard = match spec.shard {
         Some(s) => {
             let (part, info) = crate::shard::select(plan, s, spec.protocol.wait_steps as usize)?;
@@ -198,9 +213,10 @@ pub fn evaluate_plan(spec: &RunSpec, mut plan: Vec<EpisodePlan>, interrupted: Ar
         }
         None => None,
     };
-    let (mut policy, served_hash) = match spec.expert {
-        Some(_) => (None, None),
-        None => {
+    let (mut policy, served_hash) = match (spec.expert, policy) {
+        (Some(_), _) => (None, None),
+        (None, Some((p, hash))) => (Some(p), hash),
+        (None, None) => {
             let (p, hash) = make_policy(spec)?;
             (Some(p), hash)
         }
@@ -265,6 +281,7 @@ pub fn evaluate_plan(spec: &RunSpec, mut plan: Vec<EpisodePlan>, interrupted: Ar
         dataset: dataset.as_mut(),
         next_rec_id: Default::default(),
         faults: spec.faults,
+        render_every_step: spec.render_every_step,
     };
     let outcome = orch.run(plan, &mut run_dir);
     if let Some(r) = recorder {
@@ -284,7 +301,14 @@ pub fn evaluate_plan(spec: &RunSpec, mut plan: Vec<EpisodePlan>, interrupted: Ar
         Some(last) if outcome.new_records.iter().all(|r| infra(&r)) => Some(last.error.clone().unwrap_or_default()),
         _ => None,
     };
-    Ok(Evaluation { summary, interrupted: outcome.interrupted, new_episodes: outcome.new_records.len(), all_infra, dataset })
+    Ok(Evaluation {
+        summary,
+        interrupted: outcome.interrupted,
+        new_episodes: outcome.new_records.len(),
+        all_infra,
+        dataset,
+        policy_seconds: outcome.policy_seconds,
+    })
 }
 
 /// Rebuilds the tables of a run folder from its records.

@@ -1,5 +1,10 @@
-"""The speed benchmark's baseline: a plain Python loop over the same LIBERO env, task, init
-states, cameras and render settings that a geopredict-eval worker uses, with the zero action.
+"""The speed benchmark's baselines: a plain Python loop over the same LIBERO env, task, init
+states and render size that a geopredict-eval worker uses, with the zero action.
+
+- `--mode openpi` (default): as openpi's LIBERO client runs (examples/libero/main.py): both
+  cameras render at every step (robosuite's camera observables, RGB only), and every step's
+  frames are turned and resized with padding to 224 px (Pillow, openpi's image_tools).
+- `--mode floor`: no cameras at all, the physics and controller alone.
 
 Prints one JSON line: env steps run and the stepping interval (env construction excluded),
 measured exactly as geopredict-eval's records measure it.
@@ -24,22 +29,35 @@ def main():
     ap.add_argument("--wait-steps", type=int, default=10)
     ap.add_argument("--render-size", type=int, default=256)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--mode", choices=["openpi", "floor"], default="openpi")
     args = ap.parse_args()
+    cameras = args.mode != "floor"
 
     from libero.libero import benchmark, get_libero_path
-    from libero.libero.envs import OffScreenRenderEnv
+    from libero.libero.envs.env_wrapper import ControlEnv
+    from reference_transforms import resize_with_pad
 
     suite = benchmark.get_benchmark_dict()[args.benchmark]()
     task = suite.get_task(args.task)
     init_states = suite.get_task_init_states(args.task)
-    env = OffScreenRenderEnv(
+    # LIBERO's OffScreenRenderEnv is ControlEnv with an offscreen renderer.
+    env = ControlEnv(
         bddl_file_name=os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file),
+        has_renderer=False,
+        has_offscreen_renderer=cameras,
+        use_camera_obs=cameras,
         camera_names=["agentview", "robot0_eye_in_hand"],
         camera_heights=args.render_size,
         camera_widths=args.render_size,
-        camera_depths=True,
         hard_reset=False,
     )
+
+    def transform(obs):
+        # openpi's client, at every policy step: rotate 180 degrees, resize with padding to 224.
+        if cameras:
+            for name in ("agentview_image", "robot0_eye_in_hand_image"):
+                resize_with_pad(np.ascontiguousarray(obs[name][::-1, ::-1]), 224, 224)
+
     wait = [0.0] * 6 + [-1.0]
     zero = [0.0] * 6 + [-1.0]
     steps = 0
@@ -52,11 +70,12 @@ def main():
         for robot in env.env.robots:  # as the worker does: each episode from a fresh gripper command
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         env.set_init_state(init_states[k])
-        for _ in range(args.wait_steps):
+        for _ in range(args.wait_steps):  # openpi transforms no frame while objects settle
             env.step(wait)
             steps += 1
         for _ in range(args.steps):
-            _obs, _r, done, _info = env.step(zero)
+            obs, _r, done, _info = env.step(zero)
+            transform(obs)
             steps += 1
             if done:
                 break
