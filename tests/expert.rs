@@ -61,9 +61,12 @@ fn rendering_does_not_change_what_the_expert_does() {
     let strip = |r: &Value| {
         let mut r = without_timing(r);
         r.as_object_mut().unwrap().remove("protocol_hash");
+        r.as_object_mut().unwrap().remove("frames_rendered");
         r
     };
+    // Records equal to the final MuJoCo state's hash: cameras never touch the physics.
     assert_eq!(strip(&plain[0]), strip(&rendered[0]));
+    assert_eq!((plain[0]["frames_rendered"].as_u64(), rendered[0]["frames_rendered"].as_u64().is_some_and(|n| n > 0)), (Some(0), true));
     assert_ne!(plain[0]["protocol_hash"], rendered[0]["protocol_hash"], "--no-render is stamped on results");
 
     // The expert's episode is in Rerun like any policy's, with the plan phase of every step.
