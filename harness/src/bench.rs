@@ -4,6 +4,8 @@
 //!
 //! - `openpi client loop`: as openpi's LIBERO client runs, both cameras rendered and
 //!   transformed (rotate, resize with padding to 224) at every step (`plain_loop.py`);
+//! - `read-only loop`: openpi's loop rendering and transforming only the frames its policy
+//!   reads (every 5th step), the floor of any harness that renders what is read;
 //! - `physics floor`: the same loop with no cameras at all;
 //! - `geopredict-eval zero` and `geopredict-eval <checkpoint>`: the harness under the openpi
 //!   protocol with default flags (`--rerun failures` on), the zero policy and a trained one.
@@ -49,6 +51,7 @@ struct PlainLoopOutput {
 }
 
 const OPENPI_LOOP: &str = "openpi client loop";
+const READ_ONLY: &str = "read-only loop";
 const FLOOR: &str = "physics floor";
 const ZERO: &str = "geopredict-eval zero";
 
@@ -82,7 +85,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         for processes in [1usize, 2] {
             let inits: Vec<usize> = (0..args.episodes).collect();
             let chunks: Vec<Vec<usize>> = (0..processes).map(|p| inits.iter().copied().filter(|i| i % processes == p).collect()).collect();
-            for (runner, mode) in [(OPENPI_LOOP, "openpi"), (FLOOR, "floor")] {
+            for (runner, mode) in [(OPENPI_LOOP, "openpi"), (READ_ONLY, "read"), (FLOOR, "floor")] {
                 let (steps, secs) = plain_python(&python, &suite.benchmark, args.task, &chunks, args.steps, protocol.render_size, protocol.wait_steps, mode)?;
                 rows.push(measurement(runner, processes, round, steps, secs));
                 eprintln!("{}", describe(rows.last().unwrap()));
@@ -124,18 +127,20 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     for processes in [1, 2] {
         let of = |runner: &str| rows.iter().filter(|r| r.runner == runner && r.processes == processes).collect::<Vec<_>>();
         let mean = |runner: &str| of(runner).iter().map(|r| r.steps_per_s).sum::<f64>() / of(runner).len() as f64;
-        let (plain, floor) = (mean(OPENPI_LOOP), mean(FLOOR));
+        let (plain, read_only, floor) = (mean(OPENPI_LOOP), mean(READ_ONLY), mean(FLOOR));
         println!("{processes} process(es): {ZERO} / {OPENPI_LOOP} = {:.2}x; {trained} / {OPENPI_LOOP} = {:.2}x", mean(ZERO) / plain, mean(&trained) / plain);
         // The floor plus the policy's own time per env step, against the trained run's time per step.
         let t = of(&trained);
         let policy_per_step = t.iter().map(|r| r.policy_seconds.unwrap_or(0.0) / r.env_steps as f64).sum::<f64>() / t.len() as f64;
-        let bound = 1.0 / floor + policy_per_step;
+        let per_step = 1.0 / mean(&trained);
         println!(
-            "{processes} process(es): {trained} at {:.1} ms/step = {:.2}x (physics floor {:.1} ms/step + its policy {:.1} ms/step)",
-            1000.0 / mean(&trained),
-            (1.0 / mean(&trained)) / bound,
+            "{processes} process(es): {trained} at {:.1} ms/step = {:.2}x (physics floor {:.1} ms/step + its policy {:.1} ms/step), {:.2}x (read-only loop {:.1} ms/step + its policy)",
+            1000.0 * per_step,
+            per_step / (1.0 / floor + policy_per_step),
             1000.0 / floor,
-            1000.0 * policy_per_step
+            1000.0 * policy_per_step,
+            per_step / (1.0 / read_only + policy_per_step),
+            1000.0 / read_only,
         );
     }
     println!("bench.json: {}", out.join("bench.json").display());

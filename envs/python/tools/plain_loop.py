@@ -4,6 +4,9 @@ states and render size that a geopredict-eval worker uses, with the zero action.
 - `--mode openpi` (default): as openpi's LIBERO client runs (examples/libero/main.py): both
   cameras render at every step (robosuite's camera observables, RGB only), and every step's
   frames are turned and resized with padding to 224 px (Pillow, openpi's image_tools).
+- `--mode read`: openpi's loop rendering and transforming only the frames its policy reads
+  (every 5th step: camera observables enabled for that step alone, as RLinf's
+  skip_intermediate_renders does), the floor of any harness that renders what is read.
 - `--mode floor`: no cameras at all, the physics and controller alone.
 
 Prints one JSON line: env steps run and the stepping interval (env construction excluded),
@@ -29,7 +32,8 @@ def main():
     ap.add_argument("--wait-steps", type=int, default=10)
     ap.add_argument("--render-size", type=int, default=256)
     ap.add_argument("--seed", type=int, default=7)
-    ap.add_argument("--mode", choices=["openpi", "floor"], default="openpi")
+    ap.add_argument("--mode", choices=["openpi", "read", "floor"], default="openpi")
+    ap.add_argument("--replan", type=int, default=5, help="--mode read: the policy reads every N-th step")
     args = ap.parse_args()
     cameras = args.mode != "floor"
 
@@ -52,6 +56,14 @@ def main():
         hard_reset=False,
     )
 
+    camera_observables = [f"{c}_image" for c in ("agentview", "robot0_eye_in_hand")] if cameras else []
+
+    def render_next(on):
+        # `set_enabled` also resets the observable's timer: fine for timing, not for pixels.
+        if args.mode == "read":
+            for name in camera_observables:
+                env.env._observables[name].set_enabled(on)
+
     def transform(obs):
         # openpi's client, at every policy step: rotate 180 degrees, resize with padding to 224.
         if cameras:
@@ -69,13 +81,18 @@ def main():
         env.sim.reset()
         for robot in env.env.robots:  # as the worker does: each episode from a fresh gripper command
             robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+        render_next(False)
         env.set_init_state(init_states[k])
-        for _ in range(args.wait_steps):  # openpi transforms no frame while objects settle
+        for i in range(args.wait_steps):  # openpi transforms no frame while objects settle
+            render_next(i + 1 == args.wait_steps)
             env.step(wait)
             steps += 1
-        for _ in range(args.steps):
+        for t in range(args.steps):
+            read = args.mode != "read" or t % args.replan == args.replan - 1
+            render_next(read)
             obs, _r, done, _info = env.step(zero)
-            transform(obs)
+            if read:
+                transform(obs)
             steps += 1
             if done:
                 break
