@@ -210,8 +210,12 @@ struct Running {
 impl Running {
     /// Every step of this episode is observed and sent back: for its live recording or the dataset.
     fn observes_each_step(&self, dataset: bool) -> bool {
-        dataset || self.capture == Capture::Live
+        observes_each_step(self.capture, dataset)
     }
+}
+
+fn observes_each_step(capture: Capture, dataset: bool) -> bool {
+    dataset || capture == Capture::Live
 }
 
 /// One policy call of a deferred episode: what it was fed, what it returned and what ran.
@@ -534,14 +538,7 @@ impl Orchestrator<'_> {
         ep.final_state = obs.sim_state.clone();
         ep.frames_rendered += frames_rendered;
         if let Some(r) = self.recorder.filter(|_| ep.capture == Capture::Live) {
-            r.send(RecorderMsg::Start {
-                id: ep.rec_id,
-                suite: ep.plan.suite.clone(),
-                task_index: ep.plan.env.task_index,
-                init_state_index: ep.plan.init_state_index,
-                description: describe_episode(&ep.plan, &task, ep.kitchen.as_ref()),
-            });
-            r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(obs.clone()), executed: None, phase: None });
+            start_recording(r, &ep, &task, &obs);
         }
         if let Some(d) = self.dataset.as_deref_mut() {
             d.start(ep.rec_id, &ep.plan, &task, &obs);
@@ -596,7 +593,7 @@ impl Orchestrator<'_> {
             Some(r) => r.capture(&plan.suite, plan.env.task_index, plan.init_state_index, deferrable),
             None => Capture::None,
         };
-        let observe_each_step = self.dataset.is_some() || capture == Capture::Live;
+        let observe_each_step = observes_each_step(capture, self.dataset.is_some());
         let rendering = Rendering { depth: observe_each_step, every_step: self.render_every_step };
         match &plan.kitchen {
             Some(k) => pool.send(id, &ToWorker::StartKitchen(k.spec.clone())),
@@ -726,15 +723,7 @@ impl Orchestrator<'_> {
 
     fn replay_started(&self, pool: &mut WorkerPool, w: &mut WorkerState, id: usize, r: Box<Replay>, obs: &Observation) -> Slot {
         if let Some(rec) = self.recorder {
-            let (ep, task) = (&r.ep, r.ep.task.as_ref().expect("a finished episode has its task"));
-            rec.send(RecorderMsg::Start {
-                id: ep.rec_id,
-                suite: ep.plan.suite.clone(),
-                task_index: ep.plan.env.task_index,
-                init_state_index: ep.plan.init_state_index,
-                description: describe_episode(&ep.plan, task, None),
-            });
-            rec.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(obs.clone()), executed: None, phase: None });
+            start_recording(rec, &r.ep, r.ep.task.as_ref().expect("a finished episode has its task"), obs);
         }
         self.replay_call(pool, w, id, r, obs)
     }
@@ -979,6 +968,18 @@ fn inputs_digest(o: &PolicyObservation) -> [u8; 32] {
 fn state_sha256(state: &[f64]) -> String {
     let bytes: Vec<u8> = state.iter().flat_map(|v| v.to_le_bytes()).collect();
     Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Opens an episode's recording with its task card and first observation (sim step 0).
+fn start_recording(r: &Recorder, ep: &Running, task: &TaskInfo, obs: &Observation) {
+    r.send(RecorderMsg::Start {
+        id: ep.rec_id,
+        suite: ep.plan.suite.clone(),
+        task_index: ep.plan.env.task_index,
+        init_state_index: ep.plan.init_state_index,
+        description: describe_episode(&ep.plan, task, ep.kitchen.as_ref()),
+    });
+    r.send(RecorderMsg::Step { id: ep.rec_id, sim_step: 0, obs: Box::new(obs.clone()), executed: None, phase: None });
 }
 
 /// Appends one policy call's keypoints to an episode's history, keeping the newest.
