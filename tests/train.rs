@@ -118,6 +118,26 @@ fn trains_resumes_bit_for_bit_and_the_checkpoint_evaluates() {
     let ns: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(straight.join("norm_stats.json")).unwrap()).unwrap();
     assert_eq!(ns["norm_stats"]["actions"]["mean"].as_array().unwrap().len(), 7);
 
+    // The same batches as two shards on two threads: the first step's losses (same weights,
+    // same samples) equal the whole batch's to rounding, and the run says where its time went.
+    let sharded_config = tmp.path().join("tiny-shards.toml");
+    std::fs::write(&sharded_config, TINY.replace("batch_size = 4\n", "batch_size = 4\nshards = 2\n")).unwrap();
+    let sharded = tmp.path().join("sharded");
+    let out = train(&sharded_config, &data, &sharded, &["--steps", "1"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("(2 shard(s)"), "{}", String::from_utf8_lossy(&out.stderr));
+    let whole: Vec<f64> = l[1].split(',').map(|x| x.parse().unwrap()).collect();
+    let split: Vec<f64> = losses(&sharded)[1].split(',').map(|x| x.parse().unwrap()).collect();
+    for i in 2..7 {
+        assert!((whole[i] - split[i]).abs() <= 1e-5 * whole[i].abs().max(1e-3), "column {i}: whole batch {whole:?}, shards {split:?}");
+    }
+    let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(sharded.join("train.json")).unwrap()).unwrap();
+    assert!(rec["phase_seconds"]["backward"].as_f64().unwrap() > 0.0, "{rec}");
+    std::fs::write(&sharded_config, TINY.replace("batch_size = 4\n", "batch_size = 4\nshards = 5\n")).unwrap();
+    let out = train(&sharded_config, &data, &tmp.path().join("too-many"), &[]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shards = 5 must be between 1 and batch_size (4)"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!tmp.path().join("too-many").exists(), "a refused config wrote its output folder");
+
     // The checkpoint is a policy the harness evaluates.
     let run = tmp.path().join("run");
     eval_ok(&[

@@ -26,7 +26,7 @@ use geopredict_policy::rasterizer::Camera;
 use geopredict_policy::render_op::world_to_cam;
 use geopredict_policy::checkpoint::{safetensors_files, Weights};
 use geopredict_policy::tokenizer::{vocabulary_model, Tokenizer, TOKENIZER_FILES};
-use geopredict_policy::train::trainer::{sample_time, OptimConfig, StepReport, TrainBatch, Trainer};
+use geopredict_policy::train::trainer::{sample_time, OptimConfig, PhaseSeconds, StepReport, TrainBatch, Trainer};
 use geopredict_policy::train::Trainable;
 use geopredict_policy::{model_inputs, PolicyImage, PolicyObservation};
 use rand::{Rng, SeedableRng};
@@ -60,6 +60,12 @@ pub struct TrainConfig {
     pub seed: u64,
     pub steps: u64,
     pub batch_size: usize,
+    /// Each batch as this many shards of consecutive examples, trained in parallel, one per
+    /// core (`Trainer::train_step_sharded`); the losses differ from one shard's only in the
+    /// order of floating-point sums, so it is part of the config a run reproduces. 1: the whole
+    /// batch at once, each op split across candle's threads.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub shards: usize,
     /// Write the checkpoint every this many steps (and at the end).
     pub save_every: u64,
     pub data: DataConfig,
@@ -98,6 +104,14 @@ pub struct DataConfig {
     /// of drift a 10-40 sigma input; a floor keeps such states in the range it was trained on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state_std_floor: Option<Vec<f32>>,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 fn default_all() -> String {
@@ -401,9 +415,11 @@ struct BatchContext<'a> {
     dev: &'a Device,
 }
 
-fn build_batch(cx: &BatchContext, data: &TrainData, first_sample: u64, perm: &mut Option<(u64, Vec<usize>)>) -> Result<TrainBatch> {
+/// The batch of samples `first_sample..first_sample + b` (sample numbers count from the
+/// run's start; a shard is a slice of its step's).
+fn build_batch(cx: &BatchContext, data: &TrainData, first_sample: u64, b: usize, perm: &mut Option<(u64, Vec<usize>)>) -> Result<TrainBatch> {
     let (m, cfg) = (cx.model, cx.cfg);
-    let (b, h, d) = (cfg.batch_size, m.action_horizon, m.action_dim);
+    let (h, d) = (m.action_horizon, m.action_dim);
     let size = m.vision.image_size;
     let mut obs = Vec::with_capacity(b);
     let (mut actions, mut noise, mut time) = (Vec::new(), Vec::new(), Vec::new());
@@ -501,6 +517,9 @@ pub struct TrainRecord {
     /// Training wall time over every resumed part.
     pub wall_s: f64,
     pub samples_per_s: f64,
+    /// Where the last run (since its start or resume) spent its steps' time.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase_seconds: Option<PhaseSeconds>,
     pub peak_rss_mb: f64,
     pub last: Option<StepReport>,
     /// Running means of the last 100 steps' losses.
@@ -525,6 +544,16 @@ fn peak_rss_mb() -> f64 {
 /// Trains (or resumes) as `args` says; returns the record written to `train.json`.
 pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
     let cfg = TrainConfig::load(&args.config)?;
+    ensure!(
+        (1..=cfg.batch_size).contains(&cfg.shards),
+        "{}: shards = {} must be between 1 and batch_size ({})",
+        args.config.display(),
+        cfg.shards,
+        cfg.batch_size
+    );
+    if cfg.shards > 1 {
+        geopredict_policy::train::single_threaded_ops();
+    }
     let protocol = Protocol::load(&cfg.data.protocol)?;
     let sha = config_sha(&cfg)?;
     let out = &args.out;
@@ -634,6 +663,7 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
             step: trainer.step(),
             wall_s: wall,
             samples_per_s: if done > 0 { (done * cfg.batch_size as u64) as f64 / segment.elapsed().as_secs_f64() } else { previous.as_ref().map_or(0.0, |r| r.samples_per_s) },
+            phase_seconds: (done > 0).then_some(trainer.seconds),
             peak_rss_mb: peak_rss_mb(),
             last,
             final_losses: means,
@@ -651,8 +681,15 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
         record = Some(write_record(&trainer, None, &rows, 0.0, 0)?);
     }
     for step in start..total_steps {
-        let batch = build_batch(&cx, &data, step * cfg.batch_size as u64, &mut perm)?;
-        let rep = trainer.train_step(&batch).map_err(|e| anyhow::anyhow!("training step {step}: {e}"))?;
+        let data_start = std::time::Instant::now();
+        let shards = (0..cfg.shards)
+            .map(|i| {
+                let (from, to) = (i * cfg.batch_size / cfg.shards, (i + 1) * cfg.batch_size / cfg.shards);
+                build_batch(&cx, &data, step * cfg.batch_size as u64 + from as u64, to - from, &mut perm)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        trainer.seconds.data += data_start.elapsed().as_secs_f64();
+        let rep = trainer.train_step_sharded(&shards).map_err(|e| anyhow::anyhow!("training step {step}: {e}"))?;
         let elapsed = segment.elapsed().as_secs_f64();
         let sps = ((step + 1 - start) * cfg.batch_size as u64) as f64 / elapsed;
         let row = format!("{},{:e},{},{},{},{},{},{:.2},{:.1}", rep.step, rep.lr, rep.total, rep.action, rep.track, rep.depth, rep.grad_norm, sps, wall_before + elapsed);
@@ -670,6 +707,19 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
         }
     }
     bar.finish();
+    if start < total_steps {
+        let p = trainer.seconds;
+        eprintln!(
+            "train: steps {start}-{total_steps} took {:.0} s: data {:.1} s, forward {:.1} s, backward {:.1} s (rasterizer {:.1} s of both), optimizer {:.1} s ({} shard(s); forward and backward are thread-seconds)",
+            segment.elapsed().as_secs_f64(),
+            p.data,
+            p.forward,
+            p.backward,
+            p.rasterizer,
+            p.optimizer,
+            cfg.shards
+        );
+    }
     if start >= total_steps {
         eprintln!("train: {} is already at step {start}; nothing to do", out.display());
     }

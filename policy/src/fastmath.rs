@@ -3,11 +3,12 @@
 //! Why: candle's `gelu` calls libm `tanhf` per element and its softmax libm `expf` (~30 % of a
 //! chunk in perf: `__expm1f`, `__tanhf`, `__expf`), and attention as two GEMMs with a
 //! 16-long inner dimension (the Gemma experts' head dim) ran at ~10 GFLOP/s. Here all use one
-//! polynomial `exp` that LLVM vectorises (AVX2 when present), on rayon chunks. Inference
-//! only: these record no gradient. The polynomial's
+//! polynomial `exp` that LLVM vectorises (AVX2 when present), on rayon chunks. GELU is
+//! differentiable (its backward is fused too: training spent ~20 % of a step in candle's);
+//! softmax and attention record no gradient, so training falls back to candle's. The polynomial's
 //! relative error is below 2e-7 (about 1 ulp), far inside the golden 1e-4 tolerance.
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 /// Elements per rayon task: large enough that scheduling costs nothing.
@@ -102,6 +103,27 @@ fn gelu_slice(src: &[f32], dst: &mut [f32]) {
     }
 }
 
+/// GELU's derivative: with `s = sigmoid(2u)` (GELU is `x s`) and `a = e^(-2|u|)`,
+/// `s (1 - s) = a / (1 + a)^2` on both sides of 0, so
+/// `d/dx = s + 2 x u' a / (1 + a)^2`, `u' = sqrt(2/pi) (1 + 3 * 0.044715 x^2)`.
+#[inline(always)]
+fn gelu_grad_one(x: f32) -> f32 {
+    const K: f32 = 0.797_884_6; // sqrt(2 / pi)
+    let u = K * x * 0.044_715f32.mul_add(x * x, 1.0);
+    let du = K * (3.0 * 0.044_715f32).mul_add(x * x, 1.0);
+    let a = exp(-2.0 * u.abs());
+    let inv = 1.0 / (1.0 + a);
+    let s = if u >= 0.0 { inv } else { a * inv };
+    s + 2.0 * x * du * a * inv * inv
+}
+
+#[inline(always)]
+fn gelu_backward_slice(x: &[f32], grad: &[f32], dst: &mut [f32]) {
+    for ((o, &x), &g) in dst.iter_mut().zip(x).zip(grad) {
+        *o = g * gelu_grad_one(x);
+    }
+}
+
 /// Lanes of the hand-split reductions: float reductions are only vectorised when the
 /// summation order is spelled out.
 const LANES: usize = 8;
@@ -162,6 +184,31 @@ impl CustomOp1 for GeluTanh {
         out.par_chunks_mut(CHUNK).zip(src.par_chunks(CHUNK)).for_each(|(o, s)| simd!(gelu_slice(s, o)));
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
+
+    /// `grad_res * GELU'(arg)` in one pass, instead of candle's GELU backward: a cube by
+    /// `powf`, libm `tanhf` and eight elementwise ops (~20 % of a training step in perf).
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.apply_op2_no_bwd(&grad_res.contiguous()?, &GeluTanhGrad)?))
+    }
+}
+
+/// `(x, grad) -> grad * GELU'(x)`.
+struct GeluTanhGrad;
+
+impl CustomOp2 for GeluTanhGrad {
+    fn name(&self) -> &'static str {
+        "fast-gelu-tanh-grad"
+    }
+
+    fn cpu_fwd(&self, x: &CpuStorage, xl: &Layout, g: &CpuStorage, gl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, g) = (contiguous_f32(x, xl, self.name())?, contiguous_f32(g, gl, self.name())?);
+        if x.len() != g.len() {
+            candle_core::bail!("{}: {} inputs against {} gradients", self.name(), x.len(), g.len());
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK).zip(g.par_chunks(CHUNK))).for_each(|(o, (x, g))| simd!(gelu_backward_slice(x, g, o)));
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
 }
 
 struct SoftmaxLastDim;
@@ -183,13 +230,15 @@ impl CustomOp1 for SoftmaxLastDim {
     }
 }
 
-/// GELU (tanh approximation) of an f32 tensor; other devices, and tensors that need a
-/// gradient (the fused kernel records none), use candle's.
+/// GELU (tanh approximation) of an f32 tensor, differentiable ([`GeluTanh`]'s backward); other
+/// devices use candle's.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 && !x.track_op() {
-        x.contiguous()?.apply_op1_no_bwd(&GeluTanh)
-    } else {
+    if !(x.device().is_cpu() && x.dtype() == candle_core::DType::F32) {
         x.gelu()
+    } else if x.track_op() {
+        x.contiguous()?.apply_op1(GeluTanh)
+    } else {
+        x.contiguous()?.apply_op1_no_bwd(&GeluTanh)
     }
 }
 

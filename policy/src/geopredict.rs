@@ -74,6 +74,13 @@ pub struct GeoTargets {
     pub depth: Vec<Vec<DepthTarget>>,
 }
 
+/// The denominators of `L_track` and `L_depth` ([`GeoHeads::norm`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct GeoNorm {
+    pub track: f32,
+    pub depth: f32,
+}
+
 /// The three losses and their weighted sum (scalars).
 pub struct GeoLoss {
     pub action: Tensor,
@@ -157,9 +164,25 @@ impl GeoHeads {
         Tensor::cat(&[init, decoder.refined(&features, &voxels)?], 0)
     }
 
+    /// The denominators of `L_track` (real points) and `L_depth` (masked pixels) over the
+    /// examples of `targets`: from the targets alone, so a batch split into shards can give
+    /// each shard's losses as its share of the whole batch's means.
+    pub fn norm(&self, targets: &GeoTargets) -> Result<GeoNorm> {
+        let (b, k, steps, _) = targets.tracks.dims4()?;
+        let track = match &targets.track_valid {
+            None => (b * k * steps) as f32,
+            Some(valid) => valid.sum_all()?.to_scalar::<f32>()? * k as f32,
+        };
+        let ws = Workspace::of(&self.cfg);
+        let depth = targets.depth.iter().flatten().map(|v| workspace_mask(&v.depth, &v.camera, &v.cam_to_world, &ws).iter().sum::<f32>()).sum();
+        Ok(GeoNorm { track, depth })
+    }
+
     /// `L_track` (MSE over K x (H+1) points, squared distance per point as in Eq. 4, averaged
-    /// over the batch) and `L_depth` (masked L1 over examples, cameras and steps, Eq. 9).
-    pub fn losses(&self, prefix_out: &Tensor, layout: &GeoLayout, targets: &GeoTargets) -> Result<(Tensor, Tensor)> {
+    /// over the batch) and `L_depth` (masked L1 over examples, cameras and steps, Eq. 9), each
+    /// divided by its count in `norm` ([`GeoHeads::norm`] of these targets, or of the whole
+    /// batch these targets are a shard of).
+    pub fn losses(&self, prefix_out: &Tensor, layout: &GeoLayout, targets: &GeoTargets, norm: &GeoNorm) -> Result<(Tensor, Tensor)> {
         let dev = prefix_out.device();
         let zero = Tensor::zeros((), DType::F32, dev)?;
         let pred = self.tracks(prefix_out, layout)?;
@@ -167,13 +190,11 @@ impl GeoHeads {
             None => zero.clone(),
             Some(pred) => {
                 let sq = (pred - &targets.tracks)?.sqr()?.sum(candle_core::D::Minus1)?; // [B, K, H+1]
-                match &targets.track_valid {
-                    None => sq.mean_all()?,
-                    Some(valid) => {
-                        let n = valid.sum_all()?.to_scalar::<f32>()? * sq.dim(1)? as f32;
-                        (sq.broadcast_mul(&valid.unsqueeze(1)?)?.sum_all()? / n.max(1.0) as f64)?
-                    }
-                }
+                let sum = match &targets.track_valid {
+                    None => sq.sum_all()?,
+                    Some(valid) => sq.broadcast_mul(&valid.unsqueeze(1)?)?.sum_all()?,
+                };
+                (sum / norm.track.max(1.0) as f64)?
             }
         };
         if self.voxel_decoder.is_none() {
@@ -187,7 +208,6 @@ impl GeoHeads {
         };
         let steps_per_kp = self.time_pe.dim(0)?;
         let mut sum = zero;
-        let mut count = 0f32;
         for (b, views) in targets.depth.iter().enumerate() {
             let mut taus: Vec<usize> = views.iter().map(|v| v.tau).collect();
             taus.sort_unstable();
@@ -207,7 +227,6 @@ impl GeoHeads {
                 let g = self.gaussians(prefix_out, layout, b, tau, &kp)?;
                 for view in views.iter().filter(|v| v.tau == tau) {
                     let mask = workspace_mask(&view.depth, &view.camera, &view.cam_to_world, &ws);
-                    count += mask.iter().sum::<f32>();
                     let (h, w) = (view.camera.height, view.camera.width);
                     let mask = Tensor::from_vec(mask, (h, w), dev)?;
                     let gt = Tensor::from_slice(&view.depth, (h, w), dev)?;
@@ -216,7 +235,7 @@ impl GeoHeads {
                 }
             }
         }
-        let depth = (sum / count.max(1.0) as f64)?;
+        let depth = (sum / norm.depth.max(1.0) as f64)?;
         Ok((track, depth))
     }
 }

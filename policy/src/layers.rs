@@ -279,6 +279,23 @@ mod tests {
     }
 
     #[test]
+    fn fused_gelu_gradient_is_as_accurate_as_candles() {
+        // d/dx of sum(w * gelu(x)) is w * gelu'(x): against candle's backward in f64.
+        let x = seeded(11, &[16, 301], 4.0);
+        let w = seeded(12, &[16, 301], 1.0);
+        let grad = |x: &Tensor, fused: bool| {
+            let v = candle_core::Var::from_tensor(x).unwrap();
+            let y = if fused { crate::fastmath::gelu_tanh(v.as_tensor()) } else { v.as_tensor().gelu() }.unwrap();
+            let loss = (y * w.to_dtype(x.dtype()).unwrap()).unwrap().sum_all().unwrap();
+            loss.backward().unwrap().get(v.as_tensor()).unwrap().clone()
+        };
+        let exact = grad(&x.to_dtype(DType::F64).unwrap(), false);
+        let (fused, candle) = (err64(&grad(&x, true), &exact), err64(&grad(&x, false), &exact));
+        println!("gelu gradient: fused {fused:.3e}, candle {candle:.3e}");
+        assert!(fused <= candle * 1.05 + 1e-9, "gelu gradient: fused {fused:e} vs candle {candle:e}");
+    }
+
+    #[test]
     fn fused_linear_is_the_concatenation_of_its_parts() {
         let dev = Device::Cpu;
         let mut map = std::collections::HashMap::new();

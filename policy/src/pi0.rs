@@ -401,7 +401,7 @@ impl Pi0 {
         let geo = self.geo.as_ref().ok_or_else(|| candle_core::Error::Msg("geo_loss needs a GeoPredict config".into()))?;
         let out = self.compute_loss(inp, noise, actions, time)?;
         let layout = out.geo.expect("GeoPredict prefix");
-        let (track, depth) = geo.losses(&out.prefix_out, &layout, targets)?;
+        let (track, depth) = geo.losses(&out.prefix_out, &layout, targets, &geo.norm(targets)?)?;
         total_loss(&geo.cfg.loss_weights, out.loss.mean_all()?, track, depth)
     }
 }

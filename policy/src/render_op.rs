@@ -13,6 +13,22 @@ struct RenderDepth {
     camera: Camera,
 }
 
+/// Nanoseconds spent in the rasterizer (forward and backward, summed over threads) since the
+/// process started: what a training step's profile reports as the rasterizer's share.
+static RASTER_NANOS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Seconds spent rasterizing so far ([`RASTER_NANOS`]).
+pub fn raster_seconds() -> f64 {
+    RASTER_NANOS.load(std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9
+}
+
+fn timed<R>(f: impl FnOnce() -> R) -> R {
+    let t = std::time::Instant::now();
+    let r = f();
+    RASTER_NANOS.fetch_add(t.elapsed().as_nanos() as u64, std::sync::atomic::Ordering::Relaxed);
+    r
+}
+
 /// `[N * 11]` packed parameters → the rasterizer's Gaussians.
 pub fn unpack(params: &[f32]) -> Gaussians {
     let mut g = Gaussians::default();
@@ -32,14 +48,14 @@ impl CustomOp1 for RenderDepth {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let g = unpack(crate::fastmath::contiguous_f32(storage, layout, self.name())?);
-        let out = rasterizer::render_depth(&g, &self.camera);
+        let out = timed(|| rasterizer::render_depth(&g, &self.camera));
         Ok((CpuStorage::F32(out.depth), Shape::from((self.camera.height, self.camera.width))))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
         let g = unpack(&arg.flatten_all()?.to_vec1::<f32>()?);
         let grad = grad_res.flatten_all()?.to_vec1::<f32>()?;
-        let gr = rasterizer::render_depth_backward(&g, &self.camera, &grad);
+        let gr = timed(|| rasterizer::render_depth_backward(&g, &self.camera, &grad));
         let mut packed = Vec::with_capacity(g.len() * GAUSSIAN_PARAMS);
         for i in 0..g.len() {
             packed.extend_from_slice(&gr.means[i]);

@@ -304,3 +304,50 @@ fn every_ablation_column_is_a_config_with_only_its_parts() {
     let cfg: Config = serde_json::from_value(json).unwrap();
     assert!(cfg.validate().unwrap_err().to_string().contains("future_tracks"));
 }
+
+/// Example `i` of a batch as a batch of one.
+fn example(b: &TrainBatch, i: usize) -> TrainBatch {
+    let one = |t: &Tensor| t.narrow(0, i, 1).unwrap();
+    let geo = b.geo.as_ref().unwrap();
+    TrainBatch {
+        inputs: Pi0Inputs {
+            images: b.inputs.images.iter().map(one).collect(),
+            image_masks: b.inputs.image_masks.iter().map(|m| vec![m[i]]).collect(),
+            tokens: one(&b.inputs.tokens),
+            token_mask: vec![b.inputs.token_mask[i].clone()],
+            state: one(&b.inputs.state),
+            keypoint_history: b.inputs.keypoint_history.as_ref().map(one),
+        },
+        actions: one(&b.actions),
+        action_valid: one(&b.action_valid),
+        noise: one(&b.noise),
+        time: vec![b.time[i]],
+        geo: Some(GeoTargets { tracks: one(&geo.tracks), track_valid: geo.track_valid.as_ref().map(one), depth: vec![geo.depth[i].clone()] }),
+    }
+}
+
+#[test]
+fn a_batch_in_shards_trains_as_the_whole_batch() {
+    // Shards of unequal weight (4 and 2 real action steps, 5 and 3 real track steps, depth
+    // at 2 and 1 views): each loss must be its share of the whole batch's mean, not a mean of means.
+    let cfg: Config = serde_json::from_value(config_json()).unwrap();
+    let b = batch(&cfg);
+    let (mut whole, mut sharded) = (new_trainer(&cfg), new_trainer(&cfg));
+    for step in 0..3 {
+        let w = whole.train_step(&b).unwrap();
+        let s = sharded.train_step_sharded(&[example(&b, 0), example(&b, 1)]).unwrap();
+        for (name, x, y) in [("total", w.total, s.total), ("action", w.action, s.action), ("track", w.track, s.track), ("depth", w.depth, s.depth), ("grad norm", w.grad_norm, s.grad_norm)] {
+            assert!((x - y).abs() <= 1e-5 * x.abs().max(1e-3), "step {step} {name}: whole {x} vs shards {y}");
+        }
+    }
+    // (Weights are not compared: a gradient that is zero in exact arithmetic, such as a key
+    // bias's under softmax, is rounding noise either way, and AdamW's first steps move its
+    // weight by about the learning rate whatever its size.)
+    // A mean of the shards' own means would weigh the short example's steps double.
+    let mean_of_means = {
+        let (a, c) = (new_trainer(&cfg).train_step(&example(&b, 0)).unwrap(), new_trainer(&cfg).train_step(&example(&b, 1)).unwrap());
+        (a.action + c.action) / 2.0
+    };
+    let first = new_trainer(&cfg).train_step(&b).unwrap();
+    assert!((first.action - mean_of_means).abs() > 1e-4, "the test batch cannot tell a mean of means from the mean");
+}

@@ -4,9 +4,10 @@
 //! checkpoint writing and resuming (`trainer`). What a batch holds comes from the harness,
 //! which knows the datasets; nothing here knows a simulator.
 //!
-//! Gradients: the fused CPU kernels (GELU, softmax, attention, RMSNorm, LayerNorm, RoPE)
-//! record no backward, so each falls back to differentiable candle ops when its input tracks
-//! gradients (`Tensor::track_op`); inference on loaded weights keeps the fast kernels.
+//! Gradients: the fused CPU kernels (softmax, attention, RMSNorm, LayerNorm, RoPE) record no
+//! backward, so each falls back to differentiable candle ops when its input tracks gradients
+//! (`Tensor::track_op`); inference on loaded weights keeps the fast kernels. GELU's fused
+//! kernel has a fused backward and runs in training too.
 //! `Lin` keeps a transposed copy of each weight, so a model must be rebuilt with
 //! [`Trainable::model`] after every optimiser step.
 
@@ -21,6 +22,21 @@ use rand_distr::{Distribution, Normal};
 pub mod adamw;
 pub mod schedule;
 pub mod trainer;
+
+/// Makes every candle op run on its caller's thread, for a process that trains with shards
+/// ([`trainer::Trainer::train_step_sharded`]): one shard per rayon thread, no op split
+/// across cores. candle reads its thread counts from the environment (`CANDLE_NUM_THREADS`
+/// for elementwise ops, once; `RAYON_NUM_THREADS` for matmuls, at every call), so rayon's
+/// own pool is built first at its default size and the variables are set after. Call it
+/// before the first candle op, while the process has no other thread reading the environment.
+pub fn single_threaded_ops() {
+    // An error means the pool already exists (built by an earlier call): nothing to do.
+    let _ = rayon::ThreadPoolBuilder::new().build_global();
+    // Setting the environment races only with another thread reading it; rayon's workers
+    // read it only when built, above.
+    std::env::set_var("CANDLE_NUM_THREADS", "1");
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+}
 
 pub struct Trainable {
     pub cfg: Config,

@@ -10,7 +10,7 @@ use super::schedule::Schedule;
 use super::Trainable;
 use crate::checkpoint::Weights;
 use crate::config::Config;
-use crate::geopredict::{total_loss, GeoLoss, GeoTargets};
+use crate::geopredict::{total_loss, GeoLoss, GeoNorm, GeoTargets};
 use crate::pi0::{Pi0, Pi0Inputs};
 use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, Var};
@@ -74,14 +74,38 @@ pub fn sample_time(rng: &mut impl rand::Rng) -> f32 {
     beta.sample(rng) * 0.999 + 0.001
 }
 
-/// `L_total` with the padding past each episode's end left out of `L_action` and `L_track`.
-pub fn masked_loss(model: &Pi0, batch: &TrainBatch) -> Result<GeoLoss> {
+/// The denominators of a batch's three losses: real action steps, then [`GeoNorm`]'s
+/// counts (absent for a pi0 model). A batch split into shards sums its shards' counts.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LossNorm {
+    pub actions: f32,
+    pub geo: GeoNorm,
+}
+
+impl LossNorm {
+    pub fn of(model: &Pi0, batch: &TrainBatch) -> Result<Self> {
+        let actions = batch.action_valid.sum_all()?.to_scalar::<f32>()?;
+        let geo = match (&model.geo, &batch.geo) {
+            (Some(heads), Some(targets)) => heads.norm(targets)?,
+            _ => GeoNorm::default(),
+        };
+        Ok(Self { actions, geo })
+    }
+
+    fn add(self, o: Self) -> Self {
+        Self { actions: self.actions + o.actions, geo: GeoNorm { track: self.geo.track + o.geo.track, depth: self.geo.depth + o.geo.depth } }
+    }
+}
+
+/// `L_total` with the padding past each episode's end left out of `L_action` and `L_track`,
+/// each loss divided by its count in `norm` (the batch's own, or that of the whole batch
+/// `batch` is a shard of: the shards' losses then sum to the whole batch's).
+pub fn masked_loss(model: &Pi0, batch: &TrainBatch, norm: &LossNorm) -> Result<GeoLoss> {
     let out = model.compute_loss(&batch.inputs, &batch.noise, &batch.actions, &batch.time)?;
-    let n = batch.action_valid.sum_all()?.to_scalar::<f32>()?.max(1.0);
-    let action = ((&out.loss * &batch.action_valid)?.sum_all()? / n as f64)?;
+    let action = ((&out.loss * &batch.action_valid)?.sum_all()? / norm.actions.max(1.0) as f64)?;
     match (&model.geo, &batch.geo, &out.geo) {
         (Some(heads), Some(targets), Some(layout)) => {
-            let (track, depth) = heads.losses(&out.prefix_out, layout, targets)?;
+            let (track, depth) = heads.losses(&out.prefix_out, layout, targets, &norm.geo)?;
             total_loss(&heads.cfg.loss_weights, action, track, depth)
         }
         (Some(_), None, _) => Err(candle_core::Error::Msg("a GeoPredict model needs GeoPredict targets in its batch".into())),
@@ -92,6 +116,33 @@ pub fn masked_loss(model: &Pi0, batch: &TrainBatch) -> Result<GeoLoss> {
     }
 }
 
+/// Where training steps spent their time, in seconds: forward and backward summed over the
+/// shards' threads (so with shards they can add up to more than the wall time), the
+/// rasterizer's share of both, and the optimiser (norm, clipping, AdamW, EMA) on the calling thread.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize, PartialEq)]
+pub struct PhaseSeconds {
+    /// Building batches from the data (the caller's to add: the trainer gets them built).
+    pub data: f64,
+    pub forward: f64,
+    pub backward: f64,
+    pub rasterizer: f64,
+    pub optimizer: f64,
+}
+
+/// One shard's losses (as shares of the whole batch's), the gradients of every var, and the
+/// seconds of its forward and backward.
+type ShardResult = ([f32; 4], Vec<Option<Tensor>>, [f64; 2]);
+
+fn shard_gradients(model: &Pi0, vars: &[Var], batch: &TrainBatch, norm: &LossNorm) -> Result<ShardResult> {
+    let t = std::time::Instant::now();
+    let loss = masked_loss(model, batch, norm)?;
+    let forward = t.elapsed().as_secs_f64();
+    let grads = loss.total.backward()?;
+    let s = |t: &Tensor| t.to_scalar::<f32>();
+    let losses = [s(&loss.total)?, s(&loss.action)?, s(&loss.track)?, s(&loss.depth)?];
+    Ok((losses, vars.iter().map(|v| grads.get(v.as_tensor()).cloned()).collect(), [forward, t.elapsed().as_secs_f64() - forward]))
+}
+
 pub struct Trainer {
     pub trainable: Trainable,
     pub opt: AdamW,
@@ -100,6 +151,8 @@ pub struct Trainer {
     vars: Vec<Var>,
     /// The moving average of `vars`, in their order (with `cfg.ema_decay`).
     ema: Option<Vec<Tensor>>,
+    /// Time spent by the steps of this process so far.
+    pub seconds: PhaseSeconds,
 }
 
 use crate::checkpoint::TRAIN_STATE_FILE as STATE_FILE;
@@ -115,7 +168,7 @@ impl Trainer {
             }
         }
         let ema = cfg.ema_decay.map(|_| vars.iter().map(|v| Ok(v.as_tensor().copy()?.detach())).collect::<Result<Vec<_>>>()).transpose()?;
-        Ok(Self { trainable, opt, cfg, names, vars, ema })
+        Ok(Self { trainable, opt, cfg, names, vars, ema, seconds: PhaseSeconds::default() })
     }
 
     /// The weights a checkpoint holds for evaluation, by name: the moving average with
@@ -137,12 +190,48 @@ impl Trainer {
         self.vars.iter().map(|v| v.elem_count()).sum()
     }
 
-    /// Forward, backward, clip, update.
+    /// Forward, backward, clip, update, on one batch.
     pub fn train_step(&mut self, batch: &TrainBatch) -> Result<StepReport> {
+        self.train_step_sharded(std::slice::from_ref(batch))
+    }
+
+    /// [`Trainer::train_step`] on a batch given as shards (consecutive slices of its
+    /// examples): each shard's forward and backward run on its own rayon thread, and the
+    /// gradients add up, in shard order, to the whole batch's. This model's ops are too small
+    /// to gain from splitting each across cores (candle's threads spend the time waiting on
+    /// each other), so whole shards run in parallel instead, each op single-threaded
+    /// ([`super::single_threaded_ops`]). Splitting changes only the order of floating-point sums.
+    pub fn train_step_sharded(&mut self, shards: &[TrainBatch]) -> Result<StepReport> {
+        use rayon::prelude::*;
         let model = self.trainable.model()?;
-        let loss = masked_loss(&model, batch)?;
-        let grads = loss.total.backward()?;
-        let grads: Vec<Option<Tensor>> = self.vars.iter().map(|v| grads.get(v.as_tensor()).cloned()).collect();
+        let mut counts = LossNorm::default();
+        for b in shards {
+            counts = counts.add(LossNorm::of(&model, b)?);
+        }
+        let vars = &self.vars;
+        let raster_before = crate::render_op::raster_seconds();
+        let parts: Vec<ShardResult> = if shards.len() == 1 {
+            vec![shard_gradients(&model, vars, &shards[0], &counts)?]
+        } else {
+            shards.par_iter().map(|b| shard_gradients(&model, vars, b, &counts)).collect::<Result<_>>()?
+        };
+        let optimizer_start = std::time::Instant::now();
+        self.seconds.rasterizer += crate::render_op::raster_seconds() - raster_before;
+        let mut losses = [0f32; 4];
+        let mut grads: Vec<Option<Tensor>> = vec![None; vars.len()];
+        for (l, g, [forward, backward]) in parts {
+            self.seconds.forward += forward;
+            self.seconds.backward += backward;
+            for (acc, x) in losses.iter_mut().zip(l) {
+                *acc += x;
+            }
+            for (acc, x) in grads.iter_mut().zip(g) {
+                *acc = match (acc.take(), x) {
+                    (Some(a), Some(x)) => Some((a + x)?),
+                    (a, x) => a.or(x),
+                };
+            }
+        }
         let mut sq = 0f64;
         for g in grads.iter().flatten() {
             sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
@@ -167,8 +256,9 @@ impl Trainer {
                 *e = ((&*e * d)? + (v.as_tensor() * (1.0 - d))?)?.detach();
             }
         }
-        let s = |t: &Tensor| t.to_scalar::<f32>();
-        Ok(StepReport { step, lr, action: s(&loss.action)?, track: s(&loss.track)?, depth: s(&loss.depth)?, total: s(&loss.total)?, grad_norm: norm as f32 })
+        self.seconds.optimizer += optimizer_start.elapsed().as_secs_f64();
+        let [total, action, track, depth] = losses;
+        Ok(StepReport { step, lr, action, track, depth, total, grad_norm: norm as f32 })
     }
 
     /// Writes `dir/model.safetensors` ([`Trainer::eval_weights`]), `dir/config.json` and
