@@ -20,17 +20,17 @@ fn bad_suite_protocol_task_and_trials_are_refused_with_what_to_do() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("never");
     let o = out.to_str().unwrap();
-    let err = one_error_line(&["--suite", "libero-100", "--out", o]);
+    let err = one_error_line(&["--suite", "libero-100", "--policy", "zero", "--out", o]);
     assert!(err.contains("libero-spatial") && err.contains("libero-long"), "lists the valid suites: {err}");
-    let err = one_error_line(&["--suite", "libero-goal", "--protocol", "octo", "--out", o]);
+    let err = one_error_line(&["--suite", "libero-goal", "--policy", "zero", "--protocol", "octo", "--out", o]);
     assert!(err.contains("openpi") && err.contains("lerobot") && err.contains("libero-official"), "{err}");
-    let err = one_error_line(&["--suite", "libero-goal", "--tasks", "12", "--out", o]);
+    let err = one_error_line(&["--suite", "libero-goal", "--policy", "zero", "--tasks", "12", "--out", o]);
     assert!(err.contains("0..9"), "{err}");
-    let err = one_error_line(&["--suite", "libero-goal", "--trials", "51", "--out", o]);
+    let err = one_error_line(&["--suite", "libero-goal", "--policy", "zero", "--trials", "51", "--out", o]);
     assert!(err.contains("50"), "{err}");
-    let err = one_error_line(&["--suite", "libero-goal", "--noise-scale=-1", "--out", o]);
+    let err = one_error_line(&["--suite", "libero-goal", "--policy", "zero", "--noise-scale=-1", "--out", o]);
     assert!(err.contains("--noise-scale") && err.contains(">= 0"), "{err}");
-    let err = one_error_line(&["--suite", "libero-goal", "--noise-scale", "0", "--out", o]);
+    let err = one_error_line(&["--suite", "libero-goal", "--policy", "zero", "--noise-scale", "0", "--out", o]);
     assert!(err.contains("--policy pi0|geopredict"), "the zero policy samples nothing: {err}");
     assert!(!out.exists(), "nothing was written for refused runs");
 }
@@ -41,12 +41,12 @@ fn robocasa_is_refused_before_anything_starts_without_its_install() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("never");
     let o = out.to_str().unwrap();
-    let err = one_error_line(&["--suite", "robocasa", "--out", o]);
+    let err = one_error_line(&["--suite", "robocasa", "--policy", "zero", "--out", o]);
     assert!(err.contains("RoboCasa is not installed") || err.contains("has no kitchen assets"), "{err}");
     assert!(err.contains("README.md") || err.contains("download_kitchen_assets"), "says what to do: {err}");
-    let err = one_error_line(&["--suite", "robocasa", "--tasks", "PnP CTC9", "--out", o]);
+    let err = one_error_line(&["--suite", "robocasa", "--policy", "zero", "--tasks", "PnP CTC9", "--out", o]);
     assert!(err.contains("unknown RoboCasa task \"PnP CTC9\""), "task names are checked first: {err}");
-    let err = one_error_line(&["--suite", "kitchen", "--out", o]);
+    let err = one_error_line(&["--suite", "kitchen", "--policy", "zero", "--out", o]);
     assert!(err.contains("robocasa"), "the valid suites include robocasa: {err}");
     assert!(!out.exists(), "nothing was written for refused runs");
 }
@@ -58,7 +58,7 @@ fn corrupt_results_are_refused_and_left_untouched() {
     std::fs::create_dir(&dir).unwrap();
     let corrupt = b"{\"suite\": \"libero-goal\", trunc";
     std::fs::write(dir.join("episodes.jsonl"), corrupt).unwrap();
-    let err = one_error_line(&["--suite", "libero-goal", "--tasks", "0", "--trials", "1", "--out", dir.to_str().unwrap()]);
+    let err = one_error_line(&["--suite", "libero-goal", "--policy", "zero", "--tasks", "0", "--trials", "1", "--out", dir.to_str().unwrap()]);
     assert!(err.contains("corrupt"), "{err}");
     let err = one_error_line(&["summarize", dir.to_str().unwrap()]);
     assert!(err.contains("run.json") || err.contains("corrupt"), "{err}");

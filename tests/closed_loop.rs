@@ -8,7 +8,7 @@ use serde_json::Value;
 const INSTRUCTION: &str = "pick up the black bowl between the plate and the ramekin and place it on the plate";
 
 fn run_args<'a>(out: &'a str, workers: &'a str, max_steps: &'a str) -> Vec<&'a str> {
-    vec!["--suite", "libero-spatial", "--tasks", "0", "--trials", "2", "--workers", workers, "--max-steps", max_steps, "--out", out]
+    vec!["--suite", "libero-spatial", "--policy", "zero", "--tasks", "0", "--trials", "2", "--workers", workers, "--max-steps", max_steps, "--out", out]
 }
 
 #[test]
@@ -105,7 +105,7 @@ fn the_same_episodes_give_identical_records_whatever_the_worker_count() {
 fn a_worker_killed_mid_episode_is_replaced_and_the_episode_rerun() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
-    let args = ["--suite", "libero-spatial", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "20"];
+    let args = ["--suite", "libero-spatial", "--policy", "zero", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "20"];
     let mut child = std::process::Command::new(common::bin())
         .args(args)
         .arg("--out")
@@ -144,7 +144,7 @@ fn lerobot_and_libero_official_protocols_run_closed_loop_with_their_own_seeds() 
     let tmp = tempfile::tempdir().unwrap();
     for (protocol, trials, seeds) in [("lerobot", "2", vec![1000, 1001]), ("libero-official", "1", vec![10000])] {
         let out = tmp.path().join(protocol);
-        let args = ["--suite", "libero-goal", "--tasks", "1", "--trials", trials, "--workers", "1", "--max-steps", "3"];
+        let args = ["--suite", "libero-goal", "--policy", "zero", "--tasks", "1", "--trials", trials, "--workers", "1", "--max-steps", "3"];
         let mut args = args.to_vec();
         args.extend(["--rerun", "off", "--protocol", protocol, "--out", out.to_str().unwrap()]);
         eval_ok(&args);

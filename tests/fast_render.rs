@@ -122,7 +122,7 @@ fn a_kept_failure_is_re_simulated_into_the_recording_of_rendering_every_step_and
     // The zero policy fails: `--rerun failures` keeps the recordings of init states 0 and 1.
     let run = |name: &str, extra: &[&str]| {
         let out = tmp.path().join(name);
-        let mut a = vec!["--suite", "libero-object", "--tasks", "0", "--trials", "2", "--workers", "1", "--max-steps", "12"];
+        let mut a = vec!["--suite", "libero-object", "--policy", "zero", "--tasks", "0", "--trials", "2", "--workers", "1", "--max-steps", "12"];
         a.extend(["--rerun", "failures", "--out", out.to_str().unwrap()]);
         a.extend(extra);
         eval_ok(&a);

@@ -10,10 +10,11 @@ use std::time::{Duration, Instant};
 use common::{eval, eval_ok, records, without_timing, worker_pids};
 use serde_json::Value;
 
-/// libero_spatial task 0, init states 0..trials, 20 policy steps (zero policy).
+/// libero_spatial task 0, init states 0..trials, 20 policy steps, the zero policy; the out
+/// folder last.
 fn run_args(out: &std::path::Path, workers: usize, trials: usize) -> Vec<String> {
     let (w, t) = (workers.to_string(), trials.to_string());
-    let args = ["--suite", "libero-spatial", "--tasks", "0", "--trials", &t, "--workers", &w, "--max-steps", "20", "--out"];
+    let args = ["--suite", "libero-spatial", "--tasks", "0", "--trials", &t, "--workers", &w, "--max-steps", "20", "--policy", "zero", "--out"];
     args.iter().map(|s| s.to_string()).chain([out.to_str().unwrap().to_string()]).collect()
 }
 
@@ -155,7 +156,9 @@ fn a_resume_with_other_checkpoint_content_or_init_states_is_refused_and_nothing_
     let out = tmp.path().join("run");
     let mut args = run_args(&out, 1, 1);
     args[9] = "5".into(); // --max-steps 5: the episode only has to exist
-    args.extend(["--policy", "geopredict", "--checkpoint", ckpt.to_str().unwrap()].map(String::from));
+    let zero = args.iter().position(|a| a == "zero").unwrap();
+    args[zero] = "geopredict".into();
+    args.extend(["--checkpoint", ckpt.to_str().unwrap()].map(String::from));
     eval_ok(&strs(&args));
     let before = std::fs::read(out.join("episodes.jsonl")).unwrap();
     // Same path, other content: the weights at the path were replaced (here: their norm stats).

@@ -21,6 +21,7 @@ fn rerun_all_writes_an_rrd_the_viewer_reads_with_every_stream() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
     let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero"]);
     args.extend(["--rerun", "all", "--out", out.to_str().unwrap()]);
     eval_ok(&args);
     let rrd = out.join("recordings/libero-spatial_task00_init00.rrd");
@@ -64,6 +65,7 @@ fn rerun_failures_keeps_failed_episodes_only() {
     python_tool("make_goal_state.py", &["--benchmark", "libero_spatial", "--task", "0", "--out", goal.to_str().unwrap()]);
     let solved = tmp.path().join("solved");
     let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero"]);
     args.extend(["--rerun", "failures", "--init-states", goal.to_str().unwrap(), "--out", solved.to_str().unwrap()]);
     eval_ok(&args);
     assert_eq!(records(&solved)[0]["success"], true);
@@ -73,6 +75,7 @@ fn rerun_failures_keeps_failed_episodes_only() {
     // within the per-task budget: the lowest init states, whichever worker finishes first.
     let failed = tmp.path().join("failed");
     let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero"]);
     args[5] = "3"; // --trials
     args[7] = "2"; // --workers
     args.extend(["--rerun-max", "2", "--out", failed.to_str().unwrap()]);
@@ -88,6 +91,7 @@ fn video_all_writes_an_mp4_with_one_frame_per_step() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
     let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero"]);
     args.extend(["--rerun", "off", "--video", "all", "--out", out.to_str().unwrap()]);
     eval_ok(&args);
     assert!(!out.join("recordings").exists(), "--rerun off records nothing");
@@ -140,6 +144,7 @@ fn rerun_connect_streams_to_a_running_viewer_instead_of_files() {
     let out = tmp.path().join("run");
     let url = format!("rerun+http://127.0.0.1:{port}/proxy");
     let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero"]);
     args.extend(["--rerun-connect", &url, "--out", out.to_str().unwrap()]);
     let result = std::panic::catch_unwind(|| eval_ok(&args));
     std::thread::sleep(std::time::Duration::from_secs(2));

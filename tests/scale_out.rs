@@ -73,7 +73,7 @@ fn one_run_two_merged_shards_and_two_ray_shards_give_one_table() {
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("holds shard 1/2"));
     let other = tmp.path().join("other");
-    eval_ok(&["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "5", "--rerun", "off", "--out", other.to_str().unwrap()]);
+    eval_ok(&["--suite", "libero-object", "--policy", "zero", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "5", "--rerun", "off", "--out", other.to_str().unwrap()]);
     let out = eval(&["merge", tmp.path().join("mixed").to_str().unwrap(), single.to_str().unwrap(), other.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("different protocols"));

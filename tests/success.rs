@@ -13,7 +13,7 @@ fn goal_state_records_success_and_benchmark_state_records_failure() {
     // itself refuses to write a state in which LIBERO's goal check does not hold.
     python_tool("make_goal_state.py", &["--benchmark", "libero_spatial", "--task", "0", "--out", goal.to_str().unwrap()]);
 
-    let common_args = ["--suite", "libero-spatial", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10"];
+    let common_args = ["--suite", "libero-spatial", "--policy", "zero", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10"];
     let solved = tmp.path().join("solved");
     let mut args = common_args.to_vec();
     args.extend(["--init-states", goal.to_str().unwrap(), "--out", solved.to_str().unwrap()]);
@@ -43,7 +43,7 @@ fn fresh_init_states_from_liberos_sampler_run_as_episodes_the_benchmark_never_ha
     assert!(String::from_utf8_lossy(&out.stdout).contains("2 init states"), "{out:?}");
     let run = tmp.path().join("run");
     eval_ok(&[
-        "--suite", "libero-object", "--tasks", "0", "--trials", "2", "--workers", "1", "--max-steps", "2",
+        "--suite", "libero-object", "--policy", "zero", "--tasks", "0", "--trials", "2", "--workers", "1", "--max-steps", "2",
         "--init-states", fresh.to_str().unwrap(), "--rerun", "off", "--out", run.to_str().unwrap(),
     ]);
     let recs = records(&run);

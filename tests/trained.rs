@@ -35,3 +35,56 @@ fn the_shipped_checkpoint_succeeds_on_held_out_init_states() {
     let successes = recs.iter().filter(|r| r["success"] == true).count();
     assert!(successes >= 1, "the shipped checkpoint succeeded on none of {recs:?}");
 }
+
+#[test]
+fn a_run_without_policy_evaluates_the_shipped_default_and_says_what_it_was_trained_on() {
+    // The user's own command, on a suite the default was not trained on: it runs the shipped
+    // checkpoint (not silently the zero policy), and the table says what that policy knows.
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let o = eval_ok(&["--suite", "libero-long", "--tasks", "0", "--trials", "1", "--max-steps", "5", "--rerun", "off", "--out", out.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("no --policy: evaluating the shipped default"), "{stderr}");
+    let default: toml::Table = toml::from_str(&std::fs::read_to_string(geopredict_envs::pyenv::project_root().join("tasks/default_policy.toml")).unwrap()).unwrap();
+    let shipped = default["checkpoint"].as_str().unwrap();
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert!(run["checkpoint_dir"].as_str().unwrap().ends_with(shipped), "{run}");
+    assert!(run["policy"].as_str().unwrap().starts_with("geopredict"), "{run}");
+    assert!(run["policy"].as_str().unwrap().ends_with("@noise_scale=0"), "the default's sampler setting: {run}");
+    let trained = run["trained_on"].as_str().unwrap();
+    assert!(trained.starts_with("libero-object task 0 (") && trained.contains("init states 0-39"), "{trained}");
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(md.contains(&format!("- policy trained on: {trained}")), "{md}");
+    assert_eq!(records(&out)[0]["steps"], 5);
+}
+
+#[test]
+fn the_instruction_reaches_the_shipped_default() {
+    // Same images, state and keypoints; only the prompt differs (two LIBERO-object tasks, one
+    // scene): the deterministic sampler's chunk must move with it, and not with a repeat.
+    use geopredict_policy::{PolicyImage, PolicyObservation};
+    let default = geopredict_harness::cli::DefaultPolicy::load().unwrap();
+    let mut policy = geopredict_harness::run::load_policy(&default.policy, Some(&default.checkpoint()), None, false, false, 0.0).unwrap();
+    let image = |key: &str, seed: u32| PolicyImage {
+        key: key.into(),
+        height: 224,
+        width: 224,
+        rgb: (0..224 * 224 * 3u32).map(|i| (i.wrapping_mul(2_654_435_761).wrapping_add(seed) >> 24) as u8).collect(),
+    };
+    let obs = |prompt: &str| PolicyObservation {
+        images: vec![image("base_0_rgb", 1), image("left_wrist_0_rgb", 2)],
+        state: vec![-0.05, 0.0, 1.15, 3.1, 0.0, 0.0, 0.04, -0.04],
+        prompt: prompt.into(),
+        keypoints: (0..8).map(|k| [-0.6, 0.0, 0.9 + 0.05 * k as f32]).collect(),
+        keypoint_history: Vec::new(),
+        cameras: Vec::new(),
+        noise_seed: 0,
+    };
+    let own = obs("pick up the alphabet soup and place it in the basket");
+    let other = obs("pick up the cream cheese and place it in the basket");
+    let out = policy.infer(&[own.clone(), other, own]).unwrap();
+    let diff = |a: &[Vec<f32>], b: &[Vec<f32>]| a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    assert_eq!(diff(&out[0].actions, &out[2].actions), 0.0, "the same observation twice gave two chunks");
+    let moved = diff(&out[0].actions, &out[1].actions);
+    assert!(moved > 1e-3, "another task's instruction moved the chunk by only {moved}");
+}

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use serde::Deserialize;
 use geopredict_envs::pyenv::Stack;
 
 use crate::orchestrator::{ExpertSettings, FaultPolicy, Labeller};
@@ -183,7 +184,8 @@ pub struct RunArgs {
     /// Env worker processes (each ~2 GB RAM and ~1.3 cores while rendering).
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
-    /// Policy: `zero` (holds still, gripper open; the default), `zero-predicting` (zero plus
+    /// Policy (absent: the shipped default of tasks/default_policy.toml, GeoPredict-small with
+    /// `--noise-scale 0`): `zero` (holds still, gripper open), `zero-predicting` (zero plus
     /// stand-in track and depth predictions, to check recordings' prediction views), `expert`
     /// (the privileged scripted expert in each worker; tasks in tasks/expert.toml; the default
     /// of `record`), `pi0` or `geopredict` (both need --checkpoint; a GeoPredict checkpoint has
@@ -277,8 +279,9 @@ pub struct RunArgs {
     /// pi0's N(0, 1); 0 integrates from zero noise, one deterministic chunk per observation
     /// (as openpi's pi0-FAST decodes greedily at its default temperature 0). Part of the
     /// policy's identity, so runs at different scales never resume or merge into one table.
-    #[arg(long, default_value_t = 1.0)]
-    pub noise_scale: f32,
+    /// Default 1, or the default policy's (tasks/default_policy.toml) when --policy is absent.
+    #[arg(long)]
+    pub noise_scale: Option<f32>,
     /// Output folder (default: results/<suite>_<policy>_<protocol>_<UTC time>). An existing
     /// folder of the same protocol and policy is resumed.
     #[arg(long)]
@@ -537,7 +540,20 @@ impl RunArgs {
             }
             faults = faults.with_timeout(std::time::Duration::from_secs(secs));
         }
-        let policy = self.policy.clone().unwrap_or_else(|| "zero".into());
+        let default = match (&self.policy, &self.checkpoint) {
+            (None, None) => Some(DefaultPolicy::load()?),
+            (None, Some(_)) => bail!("--checkpoint needs --policy pi0|geopredict (without both, the shipped default of tasks/default_policy.toml runs)"),
+            (Some(_), _) => None,
+        };
+        let policy = match &default {
+            Some(d) => d.policy.clone(),
+            None => self.policy.clone().expect("checked above"),
+        };
+        let checkpoint = match &default {
+            Some(d) => Some(d.checkpoint()),
+            None => self.checkpoint.clone(),
+        };
+        let noise_scale = self.noise_scale.unwrap_or(default.as_ref().map_or(1.0, |d| d.noise_scale));
         if policy.starts_with("wss://") {
             bail!("--policy {policy}: TLS (wss://) is not supported; reach the server over ws:// (an SSH tunnel, for example)");
         }
@@ -545,7 +561,7 @@ impl RunArgs {
         if !remote && !POLICIES.contains(&policy.as_str()) {
             bail!("unknown policy {policy:?}; valid: {}, or ws://HOST:PORT (an openpi policy server)", POLICIES.join(", "));
         }
-        if remote && (self.checkpoint.is_some() || self.tokenizer.is_some()) {
+        if remote && (checkpoint.is_some() || self.tokenizer.is_some()) {
             bail!("--policy {policy} is served remotely: drop --checkpoint/--tokenizer (the server loads its own)");
         }
         if remote && self.server_timeout == 0 {
@@ -560,10 +576,10 @@ impl RunArgs {
             request_timeout: std::time::Duration::from_secs(self.server_timeout),
             connect_wait: std::time::Duration::from_secs(self.server_timeout),
         });
-        if (policy == "pi0" || policy == "geopredict") && self.checkpoint.is_none() {
+        if (policy == "pi0" || policy == "geopredict") && checkpoint.is_none() {
             bail!("--policy {policy} needs --checkpoint DIR (config.json + safetensors)");
         }
-        if self.no_normalize && self.checkpoint.is_none() {
+        if self.no_normalize && checkpoint.is_none() {
             bail!("--no-normalize is for --policy pi0|geopredict checkpoints without norm_stats.json");
         }
         let expert =
@@ -586,8 +602,8 @@ impl RunArgs {
             }
             protocol.cameras.clear();
         }
-        check_noise_scale(self.noise_scale)?;
-        if self.noise_scale != 1.0 && !(policy == "pi0" || policy == "geopredict") {
+        check_noise_scale(noise_scale)?;
+        if noise_scale != 1.0 && !(policy == "pi0" || policy == "geopredict") {
             bail!("--noise-scale is for --policy pi0|geopredict (a served policy samples its own noise)");
         }
         if self.predicted_depth && policy != "geopredict" {
@@ -606,6 +622,14 @@ impl RunArgs {
                 .join("results")
                 .join(format!("{suite_arg}_{slug}_{}{shard}_{stamp}", protocol.name))
         });
+        // Said once the arguments are valid, so that a refused run prints only its error.
+        if let Some(d) = &default {
+            let trained = crate::run::trained_on(&d.checkpoint()).unwrap_or_else(|| "unknown data (no train.json)".into());
+            eprintln!(
+                "no --policy: evaluating the shipped default, --policy {} --checkpoint {} --noise-scale {noise_scale}, trained on {trained} (tasks/default_policy.toml; --policy zero for the zero policy)",
+                d.policy, d.checkpoint
+            );
+        }
         Ok(RunSpec {
             suite_arg,
             suites,
@@ -614,7 +638,7 @@ impl RunArgs {
             first_trial: self.first_trial,
             workers: self.workers,
             policy,
-            checkpoint: self.checkpoint.clone(),
+            checkpoint,
             tokenizer: self.tokenizer.clone(),
             no_normalize: self.no_normalize,
             protocol,
@@ -627,7 +651,7 @@ impl RunArgs {
             video: self.video,
             video_max: self.video_max.0,
             predicted_depth: self.predicted_depth,
-            noise_scale: self.noise_scale,
+            noise_scale,
             out,
             expert,
             labeller: None,
@@ -637,6 +661,30 @@ impl RunArgs {
             shard: self.shard,
             render_every_step: self.render_every_step,
         })
+    }
+}
+
+/// What a run without `--policy` evaluates (`tasks/default_policy.toml`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DefaultPolicy {
+    pub policy: String,
+    /// Relative to the project root.
+    pub checkpoint: String,
+    pub noise_scale: f32,
+}
+
+impl DefaultPolicy {
+    pub const FILE: &'static str = "tasks/default_policy.toml";
+
+    pub fn load() -> Result<Self> {
+        let path = geopredict_envs::pyenv::project_root().join(Self::FILE);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {} (the default policy; pass --policy to choose one)", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{} is malformed", path.display()))
+    }
+
+    pub fn checkpoint(&self) -> PathBuf {
+        geopredict_envs::pyenv::project_root().join(&self.checkpoint)
     }
 }
 

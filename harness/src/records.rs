@@ -129,6 +129,14 @@ pub struct RunInfo {
     /// `lerobot-0.3`, `openpi-pytorch`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checkpoint_layout: Option<String>,
+    /// The checkpoint folder as the run was given it (or the default policy's): a name for
+    /// people; `checkpoint_hash` is its identity.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checkpoint_dir: Option<String>,
+    /// What the checkpoint was trained on, from its train.json (suites, tasks, init states,
+    /// episodes), so a table of tasks outside its data says so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trained_on: Option<String>,
     /// sha256 (12 hex) of the `--init-states` file.
     #[serde(default)]
     pub init_states_hash: Option<String>,
@@ -460,6 +468,8 @@ pub(crate) mod tests {
             packages: BTreeMap::new(),
             checkpoint_hash: None,
             checkpoint_layout: None,
+            checkpoint_dir: None,
+            trained_on: None,
             init_states_hash: None,
             created: "now".into(),
             command: vec![],

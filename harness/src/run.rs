@@ -151,6 +151,32 @@ pub fn checkpoint_hash(checkpoint: Option<&Path>, tokenizer: Option<&Path>) -> R
     Ok(Some(files_hash(&files)?))
 }
 
+/// What a checkpoint `geopredict-eval train` wrote was trained on, from its train.json:
+/// "libero-object task 0 (120 episodes, init states 0-39)". `None` for a checkpoint
+/// without one (imported, or a golden test set).
+pub fn trained_on(checkpoint: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(checkpoint.join("train.json")).ok()?;
+    let record: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let episodes = record.get("episodes")?.as_array()?;
+    // Episode keys end in `<suite>_task<TT>_init<II>` (recorded) or `_demo<NN>` (imported).
+    let mut tasks: std::collections::BTreeMap<String, std::collections::BTreeSet<usize>> = Default::default();
+    for key in episodes.iter().filter_map(|e| e.as_str()) {
+        let name = key.rsplit('/').next().unwrap_or(key);
+        let (suite, rest) = name.rsplit_once("_task")?;
+        let task: usize = rest.split('_').next()?.parse().ok()?;
+        tasks.entry(suite.to_string()).or_default().insert(task);
+    }
+    let parts: Vec<String> = tasks
+        .iter()
+        .map(|(suite, t)| {
+            let list: Vec<String> = t.iter().map(|i| i.to_string()).collect();
+            format!("{suite} task{} {}", if t.len() > 1 { "s" } else { "" }, list.join(", "))
+        })
+        .collect();
+    let init = record.get("init_states").and_then(|v| v.as_str()).unwrap_or("?");
+    Some(format!("{} ({} episodes, init states {init})", parts.join("; "), episodes.len()))
+}
+
 pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
     Ok(RunInfo {
         harness_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -166,6 +192,8 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
             Some(dir) if spec.server.is_none() => Some(geopredict_policy::layout::detect(dir)?.name().to_string()),
             _ => None,
         },
+        checkpoint_dir: spec.checkpoint.as_ref().map(|p| p.display().to_string()),
+        trained_on: spec.checkpoint.as_deref().and_then(trained_on),
         init_states_hash: spec.init_states.as_ref().map(|p| files_hash(std::slice::from_ref(p))).transpose()?,
         created: crate::stamp::utc_iso(crate::stamp::unix_now()),
         command: std::env::args().collect(),

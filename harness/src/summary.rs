@@ -162,6 +162,11 @@ impl Summary {
             run.harness_version,
             run.created,
         );
+        if let Some(t) = &run.trained_on {
+            // The last line of the header list, above the table.
+            let at = md.find("\n\n| suite |").expect("table header");
+            md.insert_str(at, &format!("\n- policy trained on: {t}"));
+        }
         for (level, r) in self.rows() {
             let task = match (level, r.task_index) {
                 ("task", Some(t)) => format!("{t}: {}", r.task_name),

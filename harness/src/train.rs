@@ -858,6 +858,15 @@ mod tests {
             assert_eq!(m.vision, serde_json::from_value::<Config>(small.model_json(300).unwrap()).unwrap().vision);
             assert_eq!(m.geopredict.as_ref().map(|g| (g.history, g.future_tracks, g.depth)), want, "{name}");
         }
+        // The multitask pair: small's model on more data, two shards; the baseline is the
+        // same budget without GeoPredict's parts.
+        let multi = TrainConfig::load(&tasks_train("multitask/object.toml")).unwrap();
+        let base = TrainConfig::load(&tasks_train("multitask/object-pi0.toml")).unwrap();
+        assert_eq!((multi.shards, multi.batch_size, multi.steps, multi.data.init_states.as_str()), (2, 32, 6000, "0-19"));
+        assert_eq!(multi.model_json(300).unwrap(), small.model_json(300).unwrap());
+        assert_eq!((base.steps, base.batch_size, base.shards, base.seed, base.optim, &base.data.init_states, base.augment), (multi.steps, multi.batch_size, multi.shards, multi.seed, multi.optim, &multi.data.init_states, multi.augment));
+        let m: Config = serde_json::from_value(base.model_json(300).unwrap()).unwrap();
+        assert!(m.geopredict.is_none() && base.data.depth_steps.is_empty());
         // The paper's config starts from an init checkpoint (its model section is that one's).
         let paper = TrainConfig::load(&tasks_train("paper.toml")).unwrap();
         assert_eq!((paper.steps, paper.batch_size, paper.optim.schedule.peak_lr, paper.data.depth_steps.len()), (40_000, 32, 2.5e-5, 51));
