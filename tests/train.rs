@@ -120,10 +120,11 @@ fn trains_resumes_bit_for_bit_and_the_checkpoint_evaluates() {
 
     // The same batches as two shards on two threads: the first step's losses (same weights,
     // same samples) equal the whole batch's to rounding, and the run says where its time went.
+    // It also keeps the step-2 checkpoint as its own folder (keep_every).
     let sharded_config = tmp.path().join("tiny-shards.toml");
-    std::fs::write(&sharded_config, TINY.replace("batch_size = 4\n", "batch_size = 4\nshards = 2\n")).unwrap();
+    std::fs::write(&sharded_config, TINY.replace("batch_size = 4\n", "batch_size = 4\nshards = 2\nkeep_every = 2\n")).unwrap();
     let sharded = tmp.path().join("sharded");
-    let out = train(&sharded_config, &data, &sharded, &["--steps", "1"]);
+    let out = train(&sharded_config, &data, &sharded, &["--steps", "2"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stderr).contains("(2 shard(s)"), "{}", String::from_utf8_lossy(&out.stderr));
     let whole: Vec<f64> = l[1].split(',').map(|x| x.parse().unwrap()).collect();
@@ -133,6 +134,10 @@ fn trains_resumes_bit_for_bit_and_the_checkpoint_evaluates() {
     }
     let rec: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(sharded.join("train.json")).unwrap()).unwrap();
     assert!(rec["phase_seconds"]["backward"].as_f64().unwrap() > 0.0, "{rec}");
+    assert!(read(&sharded.join("step-2"), "model.safetensors") == read(&sharded, "model.safetensors"), "step-2/ is not the step-2 checkpoint");
+    for f in ["config.json", "norm_stats.json", "tokenizer.model"] {
+        assert!(sharded.join("step-2").join(f).exists(), "step-2/{f}");
+    }
     std::fs::write(&sharded_config, TINY.replace("batch_size = 4\n", "batch_size = 4\nshards = 5\n")).unwrap();
     let out = train(&sharded_config, &data, &tmp.path().join("too-many"), &[]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("shards = 5 must be between 1 and batch_size (4)"), "{}", String::from_utf8_lossy(&out.stderr));

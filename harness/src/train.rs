@@ -68,6 +68,11 @@ pub struct TrainConfig {
     pub shards: usize,
     /// Write the checkpoint every this many steps (and at the end).
     pub save_every: u64,
+    /// Also keep the checkpoint of every this many steps as its own folder, `step-<N>/` in
+    /// the output (a loadable checkpoint: weights, config, norm stats, tokenizer), for a
+    /// learning curve; a multiple of `save_every`. Absent: only the latest is kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keep_every: Option<u64>,
     pub data: DataConfig,
     #[serde(default)]
     pub augment: AugmentConfig,
@@ -161,6 +166,9 @@ impl TrainConfig {
             cfg.init = Some(path.parent().unwrap_or(Path::new(".")).join(init));
         }
         ensure!(cfg.batch_size > 0 && cfg.steps > 0 && cfg.save_every > 0, "{}: batch_size, steps and save_every must be positive", path.display());
+        if let Some(k) = cfg.keep_every {
+            ensure!(k > 0 && k % cfg.save_every == 0, "{}: keep_every = {k} must be a positive multiple of save_every ({})", path.display(), cfg.save_every);
+        }
         Ok(cfg)
     }
 
@@ -704,6 +712,9 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
             trainer.save(out, &model_json)?;
             record = Some(write_record(&trainer, last, &rows, wall_before + segment.elapsed().as_secs_f64(), done - start)?);
             plot(&csv_path, &out.join("losses.png"));
+            if cfg.keep_every.is_some_and(|k| done % k == 0) {
+                keep_snapshot(out, done)?;
+            }
         }
     }
     bar.finish();
@@ -729,6 +740,20 @@ pub fn run(args: &TrainArgs) -> Result<TrainRecord> {
     };
     write_model_card(out, &cfg, &record, &model_cfg, &args.config)?;
     Ok(record)
+}
+
+/// The files of `out` that make a loadable checkpoint, copied into `out/step-<step>/`.
+fn keep_snapshot(out: &Path, step: u64) -> Result<()> {
+    let dir = out.join(format!("step-{step}"));
+    let tmp = out.join(format!("step-{step}.tmp"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    for f in ["model.safetensors", "config.json", "norm_stats.json", "tokenizer.model", "train.toml"] {
+        std::fs::copy(out.join(f), tmp.join(f)).with_context(|| format!("keeping {} of step {step}", f))?;
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::rename(&tmp, &dir)?;
+    Ok(())
 }
 
 /// Running means of the last 100 rows: total, action, track, depth.
@@ -862,7 +887,7 @@ mod tests {
         // same budget without GeoPredict's parts.
         let multi = TrainConfig::load(&tasks_train("multitask/object.toml")).unwrap();
         let base = TrainConfig::load(&tasks_train("multitask/object-pi0.toml")).unwrap();
-        assert_eq!((multi.shards, multi.batch_size, multi.steps, multi.data.init_states.as_str()), (2, 32, 6000, "0-19"));
+        assert_eq!((multi.shards, multi.batch_size, multi.steps, multi.keep_every, multi.data.init_states.as_str()), (2, 32, 6000, Some(1000), "0-19"));
         assert_eq!(multi.model_json(300).unwrap(), small.model_json(300).unwrap());
         assert_eq!((base.steps, base.batch_size, base.shards, base.seed, base.optim, &base.data.init_states, base.augment), (multi.steps, multi.batch_size, multi.shards, multi.seed, multi.optim, &multi.data.init_states, multi.augment));
         let m: Config = serde_json::from_value(base.model_json(300).unwrap()).unwrap();
