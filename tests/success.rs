@@ -50,4 +50,25 @@ fn fresh_init_states_from_liberos_sampler_run_as_episodes_the_benchmark_never_ha
     assert_eq!(recs.iter().map(|r| r["init_state_index"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1]);
     // Two draws place the arm differently (the joints' initialization noise), so they are two episodes.
     assert_ne!(recs[0]["final_eef_pos"], recs[1]["final_eef_pos"]);
+
+    // One file per task: `{task}` in the path. Task 1's episode of the templated run is the
+    // episode of task 1's own file.
+    let root = geopredict_envs::pyenv::project_root().join("tasks/init_states");
+    for t in [0, 1] {
+        std::fs::copy(root.join(format!("libero-object-{t}-fresh-1000.npy")), tmp.path().join(format!("fresh-{t}.npy"))).unwrap();
+    }
+    let template = tmp.path().join("fresh-{task}.npy");
+    let base = ["--suite", "libero-object", "--policy", "zero", "--trials", "1", "--workers", "1", "--max-steps", "2", "--rerun", "off"];
+    let (both, own) = (tmp.path().join("both"), tmp.path().join("own"));
+    eval_ok(&[&base[..], &["--tasks", "0,1", "--init-states", template.to_str().unwrap(), "--out", both.to_str().unwrap()]].concat());
+    let task1 = tmp.path().join("fresh-1.npy");
+    eval_ok(&[&base[..], &["--tasks", "1", "--init-states", task1.to_str().unwrap(), "--out", own.to_str().unwrap()]].concat());
+    let by_task: Vec<_> = records(&both).into_iter().filter(|r| r["task_index"] == 1).collect();
+    assert_eq!(by_task.len(), 1);
+    assert_eq!(by_task[0]["final_eef_pos"], records(&own)[0]["final_eef_pos"], "task 1 did not run from its own file");
+    // A task without its file is refused before anything runs, naming the file.
+    let missing = tmp.path().join("missing");
+    let out = common::eval(&[&base[..], &["--tasks", "0,2", "--init-states", template.to_str().unwrap(), "--out", missing.to_str().unwrap()]].concat());
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("fresh-2.npy"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!missing.exists());
 }

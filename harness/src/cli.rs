@@ -245,7 +245,9 @@ pub struct RunArgs {
     /// Reflections and MSAA off: ~3x faster rendering, slightly different pixels (changes the hash).
     #[arg(long)]
     pub fast_render: bool,
-    /// Init states from a .npy file [N, state_dim] instead of the benchmark's own.
+    /// Init states from a .npy file [N, state_dim] instead of the benchmark's own; `{task}`
+    /// in the path stands for the task index, one file per task (fresh states are drawn per
+    /// task: `tasks/init_states/libero-object-{task}-fresh-1000.npy`).
     #[arg(long)]
     pub init_states: Option<PathBuf>,
     /// Python stack: reference (mujoco 2.3.7, the published numbers' stack) or current.
@@ -514,7 +516,14 @@ impl RunArgs {
         let num_tasks = suites.iter().map(|s| s.tasks).min().unwrap_or(0);
         let tasks = if robocasa.is_some() { None } else { parse_tasks(&self.tasks, num_tasks)? };
         let available = match (&self.init_states, &robocasa) {
-            (Some(path), _) => npy_rows(path)?,
+            (Some(path), _) => {
+                let all: Vec<usize> = (0..num_tasks).collect();
+                let mut rows = usize::MAX;
+                for &t in tasks.as_deref().unwrap_or(&all) {
+                    rows = rows.min(npy_rows(&crate::orchestrator::init_states_file_for(path, t))?);
+                }
+                rows
+            }
             // A RoboCasa trial is a seed and a scene: as many as asked for.
             (None, Some(_)) => usize::MAX,
             (None, None) => suites.iter().map(|s| s.init_states).min().unwrap_or(0),

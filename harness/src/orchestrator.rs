@@ -5,7 +5,7 @@
 //! waiting, every worker that needs actions is served by a single batched policy call.
 
 use std::collections::VecDeque;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -105,6 +105,12 @@ pub struct KitchenTrial {
 }
 
 /// Expands suites × tasks × init states into episodes, in the order the tables list them.
+/// The `--init-states` file of task `task`: `{task}` in the path stands for the task index
+/// (one file per task: fresh states are drawn per task), a path without it serves every task.
+pub fn init_states_file_for(file: &Path, task: usize) -> PathBuf {
+    PathBuf::from(file.to_string_lossy().replace("{task}", &task.to_string()))
+}
+
 pub fn plan_episodes(
     protocol: &Protocol,
     suites: &[Suite],
@@ -128,7 +134,7 @@ pub fn plan_episodes(
                 cameras: protocol.cameras.clone(),
                 hard_reset: protocol.hard_reset,
                 fast_render: protocol.fast_render,
-                init_states_file: init_states_file.cloned(),
+                init_states_file: init_states_file.map(|f| init_states_file_for(f, task_index)),
             };
             for init_state_index in init_states.clone() {
                 plan.push(EpisodePlan {

@@ -194,7 +194,7 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
         },
         checkpoint_dir: spec.checkpoint.as_ref().map(|p| p.display().to_string()),
         trained_on: spec.checkpoint.as_deref().and_then(trained_on),
-        init_states_hash: spec.init_states.as_ref().map(|p| files_hash(std::slice::from_ref(p))).transpose()?,
+        init_states_hash: spec.init_states.as_ref().map(|p| files_hash(&init_states_files(spec, p))).transpose()?,
         created: crate::stamp::utc_iso(crate::stamp::unix_now()),
         command: std::env::args().collect(),
         shard: None,
@@ -202,6 +202,19 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
         missing_shards: Vec::new(),
         robocasa: spec.robocasa.as_ref().map(|r| r.stamp()),
     })
+}
+
+/// Every file an `--init-states` path stands for in this run (one per task with `{task}`).
+fn init_states_files(spec: &RunSpec, path: &Path) -> Vec<std::path::PathBuf> {
+    let mut files: Vec<std::path::PathBuf> = spec
+        .suites
+        .iter()
+        .flat_map(|s| spec.tasks.clone().unwrap_or_else(|| (0..s.tasks).collect()))
+        .map(|t| crate::orchestrator::init_states_file_for(path, t))
+        .collect();
+    files.sort();
+    files.dedup();
+    files
 }
 
 /// The run's episodes, before sharding: LIBERO's suites × tasks × init states, or RoboCasa's
