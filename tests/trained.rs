@@ -88,3 +88,33 @@ fn the_instruction_reaches_the_shipped_default() {
     let moved = diff(&out[0].actions, &out[1].actions);
     assert!(moved > 1e-3, "another task's instruction moved the chunk by only {moved}");
 }
+
+#[test]
+fn instruction_shift_prompts_each_scene_with_another_tasks_instruction() {
+    // Through the workers: task 0's scene prompted with task 3's words. The record says which
+    // words ran, the deterministic default's trajectory moves with them, and a folder of
+    // own-instruction episodes refuses shifted ones.
+    let tmp = tempfile::tempdir().unwrap();
+    let (own, shifted) = (tmp.path().join("own"), tmp.path().join("shifted"));
+    let base = ["--suite", "libero-object", "--tasks", "0", "--first-trial", "40", "--trials", "1", "--max-steps", "10", "--workers", "1", "--rerun", "off"];
+    eval_ok(&[&base[..], &["--out", own.to_str().unwrap()]].concat());
+    eval_ok(&[&base[..], &["--instruction-shift", "3", "--out", shifted.to_str().unwrap()]].concat());
+    let (a, b) = (&records(&own)[0], &records(&shifted)[0]);
+    assert_eq!(a["instruction"], "pick up the alphabet soup and place it in the basket", "{a}");
+    assert!(a.get("instruction_task").is_none(), "{a}");
+    assert_eq!(b["instruction"], "pick up the bbq sauce and place it in the basket", "{b}");
+    assert_eq!((b["instruction_task"].as_u64(), b["task_index"].as_u64()), (Some(3), Some(0)), "{b}");
+    assert_ne!(a["final_eef_pos"], b["final_eef_pos"], "another task's instruction left the trajectory where it was");
+    let md = std::fs::read_to_string(shifted.join("summary.md")).unwrap();
+    assert!(md.contains("- instructions: shifted by 3"), "{md}");
+
+    let mixed = common::eval(&[&base[..], &["--instruction-shift", "3", "--out", own.to_str().unwrap()]].concat());
+    let stderr = String::from_utf8_lossy(&mixed.stderr);
+    assert!(!mixed.status.success() && stderr.contains("instructions"), "{stderr}");
+    assert_eq!(records(&own).len(), 1, "the refused run touched the folder");
+    // A shift of the suite's whole length is every task's own instruction: refused, not run.
+    let whole = common::eval(&[&base[..], &["--instruction-shift", "10", "--out", tmp.path().join("whole").to_str().unwrap()]].concat());
+    let stderr = String::from_utf8_lossy(&whole.stderr);
+    assert!(!whole.status.success() && stderr.contains("use 1..9"), "{stderr}");
+    assert!(!tmp.path().join("whole").exists());
+}

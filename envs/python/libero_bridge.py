@@ -69,7 +69,7 @@ class LiberoTaskEnv:
     """One LIBERO task in one OffScreenRenderEnv, reset per episode to a fixed init state."""
 
     def __init__(self, benchmark_name, task_index, render_size, cameras, hard_reset, fast_render,
-                 init_states_file=None):
+                 init_states_file=None, instruction_task=None):
         from libero.libero import get_libero_path
         from libero.libero.envs.env_wrapper import ControlEnv
 
@@ -81,6 +81,12 @@ class LiberoTaskEnv:
         self.task_name = task.name
         # openpi and lerobot prompt with the benchmark's task language, not the BDDL's.
         self.instruction = task.language
+        if instruction_task is not None:
+            # Another task's words in this task's scene (success is still this task's goal).
+            if not 0 <= instruction_task < suite.get_num_tasks():
+                raise ValueError(f"instruction task {instruction_task} out of range for {benchmark_name} "
+                                 f"(0..{suite.get_num_tasks() - 1})")
+            self.instruction = suite.get_task(instruction_task).language
         if init_states_file:
             self.init_states = load_init_states(init_states_file)
         else:

@@ -35,6 +35,7 @@ impl<'py> LiberoEnv<'py> {
                 spec.hard_reset,
                 spec.fast_render,
                 init_file,
+                spec.instruction_task,
             ))
             .map_err(|e| py_error(py, e))
             .with_context(|| format!("building the LIBERO env for {} task {}", spec.benchmark, spec.task_index))?;

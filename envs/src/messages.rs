@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 7;
+pub const WORKER_PROTOCOL_VERSION: u32 = 8;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -27,6 +27,10 @@ pub struct EnvSpec {
     pub fast_render: bool,
     /// A user file of init states replacing the benchmark's own.
     pub init_states_file: Option<PathBuf>,
+    /// Prompt with this task's instruction (of the same benchmark) instead of the env's own:
+    /// `--instruction-shift`, which asks whether the policy follows the words or the scene.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction_task: Option<usize>,
 }
 
 /// Start an episode: (re)build the env if the spec changed, reset, wait steps.

@@ -250,6 +250,11 @@ pub struct RunArgs {
     /// task: `tasks/init_states/libero-object-{task}-fresh-1000.npy`).
     #[arg(long)]
     pub init_states: Option<PathBuf>,
+    /// Prompt each task with another task's instruction: task t gets task (t + K) mod n's
+    /// (n: the suite's tasks), in t's own scene and judged by t's own goal, to measure how much
+    /// the policy follows the words. Records keep the instruction used and whose it was.
+    #[arg(long, value_name = "K")]
+    pub instruction_shift: Option<usize>,
     /// Python stack: reference (mujoco 2.3.7, the published numbers' stack) or current.
     #[arg(long, default_value = "reference")]
     pub stack: Stack,
@@ -421,6 +426,8 @@ pub struct RunSpec {
     /// With CLI overrides applied, so its hash covers them.
     pub protocol: Protocol,
     pub init_states: Option<PathBuf>,
+    /// `--instruction-shift`: 0 prompts every task with its own instruction.
+    pub instruction_shift: usize,
     pub stack: Stack,
     pub rerun: KeepRecordings,
     pub rerun_connect: Option<String>,
@@ -476,6 +483,9 @@ impl RunArgs {
         if self.protocol != "openpi" && self.protocol != crate::robocasa::PROTOCOL_NAME {
             bail!("--protocol {} is a LIBERO protocol: RoboCasa runs under its Human-50 protocol (tasks/robocasa.toml); drop --protocol", self.protocol);
         }
+        if self.instruction_shift.is_some() {
+            bail!("--instruction-shift is for LIBERO suites: a RoboCasa trial's instruction comes from the kitchen it draws");
+        }
         if self.init_states.is_some() {
             bail!("--init-states is for LIBERO suites: a RoboCasa trial is fixed by its index (scene k mod 5, seed)");
         }
@@ -514,6 +524,10 @@ impl RunArgs {
             protocol.fast_render = true;
         }
         let num_tasks = suites.iter().map(|s| s.tasks).min().unwrap_or(0);
+        let instruction_shift = self.instruction_shift.unwrap_or(0);
+        if let Some(s) = suites.iter().find(|s| instruction_shift != 0 && instruction_shift % s.tasks == 0) {
+            bail!("--instruction-shift {instruction_shift} would prompt every task of {} with its own instruction; use 1..{}", s.name, s.tasks - 1);
+        }
         let tasks = if robocasa.is_some() { None } else { parse_tasks(&self.tasks, num_tasks)? };
         let available = match (&self.init_states, &robocasa) {
             (Some(path), _) => {
@@ -652,6 +666,7 @@ impl RunArgs {
             no_normalize: self.no_normalize,
             protocol,
             init_states: self.init_states.clone(),
+            instruction_shift,
             stack: if robocasa.is_some() { geopredict_envs::pyenv::Stack::RoboCasa } else { self.stack },
             robocasa,
             rerun: if self.rerun_connect.is_some() && self.rerun == KeepRecordings::Failures { KeepRecordings::All } else { self.rerun },

@@ -135,6 +135,7 @@ pub fn plan_episodes(
                 hard_reset: protocol.hard_reset,
                 fast_render: protocol.fast_render,
                 init_states_file: init_states_file.map(|f| init_states_file_for(f, task_index)),
+                instruction_task: None,
             };
             for init_state_index in init_states.clone() {
                 plan.push(EpisodePlan {
@@ -153,6 +154,15 @@ pub fn plan_episodes(
         }
     }
     Ok(plan)
+}
+
+/// `--instruction-shift k`: each LIBERO episode of task t is prompted with task (t + k) mod n's
+/// instruction, n its suite's task count, in t's own scene and judged by t's own goal.
+pub fn shift_instructions(plan: &mut [EpisodePlan], suites: &[Suite], shift: usize) {
+    for ep in plan.iter_mut().filter(|ep| ep.kitchen.is_none()) {
+        let n = suites.iter().find(|s| s.benchmark == ep.env.benchmark).map_or(0, |s| s.tasks);
+        ep.env.instruction_task = (shift % n.max(1) != 0).then(|| (ep.env.task_index + shift) % n);
+    }
 }
 
 /// What a worker is sent to start `plan`'s episode under `protocol`.
@@ -803,6 +813,7 @@ impl Orchestrator<'_> {
             task_index: ep.plan.env.task_index,
             task_name: task.name,
             instruction: task.instruction,
+            instruction_task: ep.plan.env.instruction_task,
             init_state_index: ep.plan.init_state_index,
             seed: ep.plan.seed,
             success,

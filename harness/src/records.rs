@@ -27,7 +27,12 @@ pub struct EpisodeRecord {
     pub benchmark: String,
     pub task_index: usize,
     pub task_name: String,
+    /// What the policy was prompted with: the task's own instruction, or with
+    /// `--instruction-shift` another task's (`instruction_task`).
     pub instruction: String,
+    /// `--instruction-shift`: the task whose instruction `instruction` is (absent: its own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction_task: Option<usize>,
     pub init_state_index: usize,
     pub seed: u64,
     pub success: bool,
@@ -154,6 +159,9 @@ pub struct RunInfo {
     /// `--suite robocasa`: the RoboCasa that ran and whose task names.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub robocasa: Option<crate::robocasa::RoboCasaStamp>,
+    /// `--instruction-shift k`: task t was prompted with task (t + k) mod n's instruction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction_shift: Option<usize>,
 }
 
 pub const EPISODES_FILE: &str = "episodes.jsonl";
@@ -374,6 +382,8 @@ fn check_same_inputs(dir: &Path, old: &RunInfo, new: &RunInfo) -> Result<()> {
     }
     differs("checkpoint content (sha256)", &old.checkpoint_hash, &new.checkpoint_hash)?;
     differs("init-states file (sha256)", &old.init_states_hash, &new.init_states_hash)?;
+    let prompts = |s: Option<usize>| Some(s.map_or("each task's own".to_string(), |k| format!("--instruction-shift {k}")));
+    differs("instructions", &prompts(old.instruction_shift), &prompts(new.instruction_shift))?;
     if old.shard != new.shard {
         let show = |s: &Option<crate::shard::ShardInfo>| match s {
             Some(s) => format!("shard {}/{} of plan {}", s.index, s.count, s.plan_sha),
@@ -434,6 +444,7 @@ pub(crate) mod tests {
             task_index: task,
             task_name: format!("task{task}"),
             instruction: "pick".into(),
+            instruction_task: None,
             init_state_index: init,
             seed: 7,
             success,
@@ -477,6 +488,7 @@ pub(crate) mod tests {
             merged_from: vec![],
             missing_shards: vec![],
             robocasa: None,
+            instruction_shift: None,
         }
     }
 

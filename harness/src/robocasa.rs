@@ -400,6 +400,7 @@ impl RoboCasaRun {
                         hard_reset: false,
                         fast_render: false,
                         init_states_file: None,
+                        instruction_task: None,
                     },
                     init_state_index: trial,
                     seed,

@@ -201,6 +201,7 @@ pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
         merged_from: Vec::new(),
         missing_shards: Vec::new(),
         robocasa: spec.robocasa.as_ref().map(|r| r.stamp()),
+        instruction_shift: (spec.instruction_shift != 0).then_some(spec.instruction_shift),
     })
 }
 
@@ -223,7 +224,11 @@ pub fn plan(spec: &RunSpec) -> Result<Vec<EpisodePlan>> {
     let trials = spec.first_trial..spec.first_trial + spec.trials;
     match &spec.robocasa {
         Some(r) => r.plan(&spec.protocol, trials),
-        None => plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), trials, spec.init_states.as_ref()),
+        None => {
+            let mut plan = plan_episodes(&spec.protocol, &spec.suites, spec.tasks.as_deref(), trials, spec.init_states.as_ref())?;
+            crate::orchestrator::shift_instructions(&mut plan, &spec.suites, spec.instruction_shift);
+            Ok(plan)
+        }
     }
 }
 

@@ -167,6 +167,10 @@ impl Summary {
             let at = md.find("\n\n| suite |").expect("table header");
             md.insert_str(at, &format!("\n- policy trained on: {t}"));
         }
+        if let Some(k) = run.instruction_shift {
+            let at = md.find("\n\n| suite |").expect("table header");
+            md.insert_str(at, &format!("\n- instructions: shifted by {k}: task t prompted with task (t + {k}) mod n's, n the suite's tasks (success is still t's own goal)"));
+        }
         for (level, r) in self.rows() {
             let task = match (level, r.task_index) {
                 ("task", Some(t)) => format!("{t}: {}", r.task_name),
