@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The README's main command: builds geopredict-eval (into the same target dir as
 # scripts/test.sh, so the two share one build) and evaluates. With no arguments it runs the
-# default job: the shipped GeoPredict-small checkpoint on LIBERO-object task 0, on init states
-# its training data did not use. Any arguments go to geopredict-eval instead.
+# default job: the shipped default policy (tasks/default_policy.toml: the multitask
+# GeoPredict-small and its sampler setting) on all ten LIBERO-object tasks, at init states
+# 40 and 41, which its training data did not use. Any arguments go to geopredict-eval instead.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/geopredict-eval/target}"
@@ -10,7 +11,7 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/geopredict-eval/target
 export GEOPREDICT_ROOT="$PWD"
 export CARGO_BUILD_JOBS="${CARGO_BUILD_JOBS:-2}"
 
-default_args=(--suite libero-object --tasks 0 --first-trial 40 --trials 2 --policy geopredict --checkpoint checkpoints/geopredict-small-libero-object-3seeds --noise-scale 0)
+default_args=(--suite libero-object --first-trial 40 --trials 2)
 
 if [ $# -eq 0 ]; then
     set -- "${default_args[@]}"

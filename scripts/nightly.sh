@@ -3,7 +3,7 @@
 # night (paired McNemar per task and suite, non-zero exit on a significant regression) and
 # append to the history (CSV + PNG). docs/nightly.md has the cron and CI examples.
 #
-#   scripts/nightly.sh [POLICY ARGS...]     default: the shipped GeoPredict-small checkpoint
+#   scripts/nightly.sh [POLICY ARGS...]     default: the shipped default (tasks/default_policy.toml)
 #
 # Settings (environment):
 #   NIGHTLY_DIR     where nights go: NIGHTLY_DIR/<UTC date>/, history.csv, history.png
@@ -26,9 +26,8 @@ suite="${NIGHTLY_SUITE:-libero}"
 shards="${NIGHTLY_SHARDS:-1}"
 read -r -a extra <<< "${NIGHTLY_ARGS:-}"
 read -r -a preflight_extra <<< "${NIGHTLY_PREFLIGHT_ARGS:-}"
-if [ $# -eq 0 ]; then
-    set -- --policy geopredict --checkpoint checkpoints/geopredict-small-libero-object
-fi
+# No policy arguments: no --policy, so the run evaluates the shipped default
+# (tasks/default_policy.toml) and its table header says what that policy was trained on.
 
 cargo build --release --quiet -p geopredict-harness
 bin="$CARGO_TARGET_DIR/release/geopredict-eval"

@@ -1,7 +1,7 @@
 //! The shipped checkpoint through the README's main command (`scripts/eval.sh` with no
 //! arguments, whose default arguments this test reads from the script): it loads, runs the
-//! held-out init states in closed loop (with the sampler the script names, `--noise-scale 0`),
-//! and succeeds at least once.
+//! held-out init states of every task it names in closed loop (with the default's sampler,
+//! `--noise-scale 0`), and succeeds at least once on each task.
 
 mod common;
 
@@ -16,24 +16,28 @@ fn readme_default_args() -> Vec<String> {
 
 #[test]
 fn the_shipped_checkpoint_succeeds_on_held_out_init_states() {
+    // No --policy in the script: the run is the shipped default's, and it must know the
+    // suite, not one task: at least one success on each task's two held-out init states.
     let args = readme_default_args();
-    assert!(args.windows(2).any(|w| w[0] == "--policy" && w[1] == "geopredict"), "{args:?}");
+    assert!(!args.iter().any(|a| a == "--policy"), "the main command names its own policy: {args:?}");
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("run");
     let mut full: Vec<&str> = args.iter().map(String::as_str).collect();
-    let root = geopredict_envs::pyenv::project_root();
-    let ckpt_at = full.iter().position(|a| *a == "--checkpoint").unwrap() + 1;
-    let ckpt = root.join(full[ckpt_at]).to_string_lossy().to_string();
-    full[ckpt_at] = &ckpt;
     full.extend(["--rerun", "off", "--out", out.to_str().unwrap()]);
     eval_ok(&full);
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let default = geopredict_harness::cli::DefaultPolicy::load().unwrap();
+    assert!(run["checkpoint_dir"].as_str().unwrap().ends_with(&default.checkpoint), "{run}");
     let recs = records(&out);
-    assert_eq!(recs.len(), 2);
+    let tasks: std::collections::BTreeSet<u64> = recs.iter().map(|r| r["task_index"].as_u64().unwrap()).collect();
+    assert!(tasks.len() >= 2, "the main command runs {tasks:?}: at least two tasks");
     for r in &recs {
         assert!(r["init_state_index"].as_u64().unwrap() >= 40, "held-out init states only: {r}");
     }
-    let successes = recs.iter().filter(|r| r["success"] == true).count();
-    assert!(successes >= 1, "the shipped checkpoint succeeded on none of {recs:?}");
+    for t in tasks {
+        let (wins, runs) = recs.iter().filter(|r| r["task_index"] == t).fold((0, 0), |(w, n), r| (w + (r["success"] == true) as usize, n + 1));
+        assert!(wins >= 1, "the shipped checkpoint succeeded on 0 of task {t}'s {runs} held-out episodes");
+    }
 }
 
 #[test]
@@ -52,7 +56,7 @@ fn a_run_without_policy_evaluates_the_shipped_default_and_says_what_it_was_train
     assert!(run["policy"].as_str().unwrap().starts_with("geopredict"), "{run}");
     assert!(run["policy"].as_str().unwrap().ends_with("@noise_scale=0"), "the default's sampler setting: {run}");
     let trained = run["trained_on"].as_str().unwrap();
-    assert!(trained.starts_with("libero-object task 0 (") && trained.contains("init states 0-39"), "{trained}");
+    assert!(trained.starts_with("libero-object tasks 0-9 (") && trained.contains("init states 0-19"), "{trained}");
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(md.contains(&format!("- policy trained on: {trained}")), "{md}");
     assert_eq!(records(&out)[0]["steps"], 5);
@@ -91,24 +95,27 @@ fn the_instruction_reaches_the_shipped_default() {
 
 #[test]
 fn instruction_shift_prompts_each_scene_with_another_tasks_instruction() {
-    // Through the workers: task 0's scene prompted with task 3's words. The record says which
-    // words ran, the deterministic default's trajectory moves with them, and a folder of
-    // own-instruction episodes refuses shifted ones.
+    // Through the workers: task 0's scene prompted with task 1's words (its cream cheese is in
+    // task 0's scene). The record says which words ran and whether their goal was reached,
+    // the deterministic default's trajectory moves with them, and a folder of own-instruction
+    // episodes refuses shifted ones.
     let tmp = tempfile::tempdir().unwrap();
     let (own, shifted) = (tmp.path().join("own"), tmp.path().join("shifted"));
     let base = ["--suite", "libero-object", "--tasks", "0", "--first-trial", "40", "--trials", "1", "--max-steps", "10", "--workers", "1", "--rerun", "off"];
     eval_ok(&[&base[..], &["--out", own.to_str().unwrap()]].concat());
-    eval_ok(&[&base[..], &["--instruction-shift", "3", "--out", shifted.to_str().unwrap()]].concat());
+    eval_ok(&[&base[..], &["--instruction-shift", "1", "--out", shifted.to_str().unwrap()]].concat());
     let (a, b) = (&records(&own)[0], &records(&shifted)[0]);
     assert_eq!(a["instruction"], "pick up the alphabet soup and place it in the basket", "{a}");
-    assert!(a.get("instruction_task").is_none(), "{a}");
-    assert_eq!(b["instruction"], "pick up the bbq sauce and place it in the basket", "{b}");
-    assert_eq!((b["instruction_task"].as_u64(), b["task_index"].as_u64()), (Some(3), Some(0)), "{b}");
+    assert!(a.get("instruction_task").is_none() && a.get("instruction_goal_reached").is_none(), "{a}");
+    assert_eq!(b["instruction"], "pick up the cream cheese and place it in the basket", "{b}");
+    assert_eq!((b["instruction_task"].as_u64(), b["task_index"].as_u64()), (Some(1), Some(0)), "{b}");
+    // Checked in the scene after every policy call; 10 steps cannot carry the cheese to the basket.
+    assert_eq!(b["instruction_goal_reached"], false, "{b}");
     assert_ne!(a["final_eef_pos"], b["final_eef_pos"], "another task's instruction left the trajectory where it was");
     let md = std::fs::read_to_string(shifted.join("summary.md")).unwrap();
-    assert!(md.contains("- instructions: shifted by 3"), "{md}");
+    assert!(md.contains("- instructions: shifted by 1") && md.contains("| 0 / 1 |"), "{md}");
 
-    let mixed = common::eval(&[&base[..], &["--instruction-shift", "3", "--out", own.to_str().unwrap()]].concat());
+    let mixed = common::eval(&[&base[..], &["--instruction-shift", "1", "--out", own.to_str().unwrap()]].concat());
     let stderr = String::from_utf8_lossy(&mixed.stderr);
     assert!(!mixed.status.success() && stderr.contains("instructions"), "{stderr}");
     assert_eq!(records(&own).len(), 1, "the refused run touched the folder");

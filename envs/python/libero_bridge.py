@@ -87,6 +87,12 @@ class LiberoTaskEnv:
                 raise ValueError(f"instruction task {instruction_task} out of range for {benchmark_name} "
                                  f"(0..{suite.get_num_tasks() - 1})")
             self.instruction = suite.get_task(instruction_task).language
+            other = suite.get_task(instruction_task)
+            from libero.libero.envs.bddl_utils import robosuite_parse_problem
+            other_bddl = os.path.join(get_libero_path("bddl_files"), other.problem_folder, other.bddl_file)
+            self._instruction_goal = robosuite_parse_problem(other_bddl)["goal_state"]
+        else:
+            self._instruction_goal = None
         if init_states_file:
             self.init_states = load_init_states(init_states_file)
         else:
@@ -317,6 +323,17 @@ class LiberoTaskEnv:
 
     def check_success(self):
         return bool(self.env.check_success())
+
+    def instruction_goal(self):
+        """Whether the goal of the task whose instruction prompts this scene holds now: None
+        with the scene's own instruction, or when that goal names an object this scene lacks."""
+        if self._instruction_goal is None:
+            return None
+        inner = self.env.env
+        names = [n for pred in self._instruction_goal for n in pred[1:]]
+        if any(n not in inner.object_states_dict for n in names):
+            return None
+        return all(bool(inner._eval_predicate(pred)) for pred in self._instruction_goal)
 
     def observe(self):
         """The current observation: raw (OpenGL-order) frames, metric depth and geometry. Frames

@@ -65,6 +65,13 @@ impl<'py> LiberoEnv<'py> {
         Ok(())
     }
 
+    /// With another task's instruction (`EnvSpec::instruction_task`): whether that task's goal
+    /// holds in this scene now (None: its own instruction, or the goal names an absent object).
+    pub fn instruction_goal(&self) -> Result<Option<bool>> {
+        let py = self.env.py();
+        Ok(self.env.call_method0("instruction_goal").map_err(|e| py_error(py, e))?.extract()?)
+    }
+
     /// Camera frames this env has rendered since it was built.
     pub fn frames_rendered(&self) -> Result<u64> {
         Ok(self.env.getattr("frames_rendered")?.extract()?)

@@ -272,6 +272,10 @@ pub struct Stepped {
     pub expert: Vec<ExpertStep>,
     /// Camera frames this request rendered, by the worker's own count.
     pub frames_rendered: u64,
+    /// With another task's instruction: whether that task's goal holds after the last step
+    /// run (None: the scene's own instruction, or the goal's objects are not in this scene).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction_goal: Option<bool>,
 }
 
 /// One expert step: the clean action (the training label), the one executed (label plus
@@ -392,7 +396,7 @@ mod tests {
     #[test]
     fn observation_round_trips_through_messagepack() {
         let expert = vec![ExpertStep { label: [0.5; 7], executed: [0.25; 7], phase: "lift".into() }];
-        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs(), intermediate: vec![sample_obs()], expert, frames_rendered: 4 });
+        let msg = FromWorker::Stepped(Stepped { steps_run: 5, done: true, obs: sample_obs(), intermediate: vec![sample_obs()], expert, frames_rendered: 4, instruction_goal: Some(true) });
         let bytes = rmp_serde::to_vec_named(&msg).unwrap();
         let back: FromWorker = rmp_serde::from_slice(&bytes).unwrap();
         assert_eq!(back, msg);

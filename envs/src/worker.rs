@@ -155,11 +155,18 @@ trait StepEnv {
     fn observe(&self) -> Result<Observation>;
     fn expert_step(&self, observed: bool) -> Result<(bool, ExpertStep)>;
     fn expert_label_step(&self, action: &[f64], observed: bool) -> Result<(bool, ExpertStep)>;
+    /// The prompted task's goal when it is another task's (LIBERO's `--instruction-shift`).
+    fn instruction_goal(&self) -> Result<Option<bool>> {
+        Ok(None)
+    }
 }
 
 impl StepEnv for LiberoEnv<'_> {
     fn configure_rendering(&self, rendering: Rendering) -> Result<()> {
         LiberoEnv::configure_rendering(self, rendering)
+    }
+    fn instruction_goal(&self) -> Result<Option<bool>> {
+        LiberoEnv::instruction_goal(self)
     }
     fn frames_rendered(&self) -> Result<u64> {
         LiberoEnv::frames_rendered(self)
@@ -236,7 +243,8 @@ fn step(env: Option<&impl StepEnv>, req: &StepRequest) -> Result<Stepped> {
         }
     }
     let obs = e.observe()?;
-    Ok(Stepped { steps_run, done, obs, intermediate, expert, frames_rendered: e.frames_rendered()? - frames_before })
+    let instruction_goal = e.instruction_goal()?;
+    Ok(Stepped { steps_run, done, obs, intermediate, expert, frames_rendered: e.frames_rendered()? - frames_before, instruction_goal })
 }
 
 /// The kernel kills this worker when the orchestrator dies, even by SIGKILL (a closed stdin

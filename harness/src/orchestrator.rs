@@ -219,6 +219,8 @@ struct Running {
     frames_rendered: u64,
     /// MuJoCo's flattened state after the last step.
     final_state: Vec<f64>,
+    /// `--instruction-shift`: whether the prompted task's goal has held after a step request.
+    instruction_goal_reached: Option<bool>,
     /// A deferred episode's policy calls, to re-simulate it for its recording.
     trace: Vec<TracedCall>,
 }
@@ -499,6 +501,9 @@ impl Orchestrator<'_> {
                     }
                 }
                 ep.frames_rendered += s.frames_rendered;
+                if let Some(held) = s.instruction_goal {
+                    ep.instruction_goal_reached = Some(ep.instruction_goal_reached == Some(true) || held);
+                }
                 // The observations after steps 1..n-1 of the request, then after step n.
                 for (i, obs) in s.intermediate.iter().chain([&s.obs]).enumerate() {
                     let executed = ep.sent.get(i).cloned();
@@ -634,6 +639,7 @@ impl Orchestrator<'_> {
             capture,
             frames_rendered: 0,
             final_state: Vec::new(),
+            instruction_goal_reached: None,
             trace: Vec::new(),
         }
     }
@@ -814,6 +820,7 @@ impl Orchestrator<'_> {
             task_name: task.name,
             instruction: task.instruction,
             instruction_task: ep.plan.env.instruction_task,
+            instruction_goal_reached: ep.instruction_goal_reached,
             init_state_index: ep.plan.init_state_index,
             seed: ep.plan.seed,
             success,

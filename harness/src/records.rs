@@ -33,6 +33,11 @@ pub struct EpisodeRecord {
     /// `--instruction-shift`: the task whose instruction `instruction` is (absent: its own).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub instruction_task: Option<usize>,
+    /// With `instruction_task`: whether that task's goal held after some policy call (the
+    /// policy did what the words asked in another task's scene); absent when the goal names
+    /// an object this scene lacks.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction_goal_reached: Option<bool>,
     pub init_state_index: usize,
     pub seed: u64,
     pub success: bool,
@@ -445,6 +450,7 @@ pub(crate) mod tests {
             task_name: format!("task{task}"),
             instruction: "pick".into(),
             instruction_task: None,
+            instruction_goal_reached: None,
             init_state_index: init,
             seed: 7,
             success,

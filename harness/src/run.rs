@@ -169,12 +169,24 @@ pub fn trained_on(checkpoint: &Path) -> Option<String> {
     let parts: Vec<String> = tasks
         .iter()
         .map(|(suite, t)| {
-            let list: Vec<String> = t.iter().map(|i| i.to_string()).collect();
-            format!("{suite} task{} {}", if t.len() > 1 { "s" } else { "" }, list.join(", "))
+            format!("{suite} task{} {}", if t.len() > 1 { "s" } else { "" }, spans(t))
         })
         .collect();
     let init = record.get("init_states").and_then(|v| v.as_str()).unwrap_or("?");
     Some(format!("{} ({} episodes, init states {init})", parts.join("; "), episodes.len()))
+}
+
+/// Sorted indices as runs, the way `--tasks` takes them: {0, 1, 2, 5} -> "0-2, 5".
+fn spans(indices: &std::collections::BTreeSet<usize>) -> String {
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    for &i in indices {
+        match runs.last_mut() {
+            Some((_, end)) if *end + 1 == i => *end = i,
+            _ => runs.push((i, i)),
+        }
+    }
+    let runs: Vec<String> = runs.iter().map(|&(a, b)| if a == b { a.to_string() } else { format!("{a}-{b}") }).collect();
+    runs.join(", ")
 }
 
 pub fn run_info(spec: &RunSpec, policy_name: &str) -> Result<RunInfo> {
@@ -365,4 +377,15 @@ pub fn write_summary(dir: &std::path::Path) -> Result<Summary> {
     let summary = summarize(&info, &records);
     summary.write(dir)?;
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn trained_on_names_task_runs_as_tasks_takes_them() {
+        let set = |v: &[usize]| v.iter().copied().collect();
+        assert_eq!(super::spans(&set(&[0, 1, 2, 3, 4, 5, 6, 7, 8, 9])), "0-9");
+        assert_eq!(super::spans(&set(&[0, 1, 2, 5, 7, 8])), "0-2, 5, 7-8");
+        assert_eq!(super::spans(&set(&[4])), "4");
+    }
 }

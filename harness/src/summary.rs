@@ -26,6 +26,12 @@ pub struct Row {
     pub success_pct: f64,
     pub wilson_low_pct: f64,
     pub wilson_high_pct: f64,
+    /// `--instruction-shift`: episodes in which the prompted task's goal held, of those whose
+    /// scene has that goal's objects (absent for runs with each task's own instruction).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prompted_goal_reached: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prompted_goal_trials: Option<usize>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -58,6 +64,8 @@ fn row(suite: &str, task_index: Option<usize>, task_name: &str, recs: &[&Episode
     let trials = recs.len() - infra;
     let successes = recs.iter().filter(|r| r.success).count();
     let (lo, hi) = wilson_95(successes, trials);
+    let prompted: Vec<bool> = recs.iter().filter(|r| r.failure_kind != Some(FailureKind::Infra)).filter_map(|r| r.instruction_goal_reached).collect();
+    let shifted = recs.iter().any(|r| r.instruction_task.is_some());
     Row {
         suite: suite.to_string(),
         task_index,
@@ -68,6 +76,8 @@ fn row(suite: &str, task_index: Option<usize>, task_name: &str, recs: &[&Episode
         success_pct: if trials == 0 { 0.0 } else { 100.0 * successes as f64 / trials as f64 },
         wilson_low_pct: lo,
         wilson_high_pct: hi,
+        prompted_goal_reached: shifted.then(|| prompted.iter().filter(|&&g| g).count()),
+        prompted_goal_trials: shifted.then_some(prompted.len()),
     }
 }
 
@@ -119,12 +129,17 @@ impl Summary {
     /// protocol hash and git revision so a CSV row is traceable on its own.
     pub fn csv(&self) -> Result<String> {
         let mut w = csv::Writer::from_writer(Vec::new());
-        w.write_record([
+        let shifted = self.run.instruction_shift.is_some();
+        let mut header = vec![
             "level", "suite", "task_index", "task_name", "successes", "trials", "infra_failures", "success_pct",
             "wilson95_low_pct", "wilson95_high_pct", "policy", "protocol", "protocol_hash", "git_revision",
-        ])?;
+        ];
+        if shifted {
+            header.extend(["prompted_goal_reached", "prompted_goal_trials"]);
+        }
+        w.write_record(&header)?;
         for (level, r) in self.rows() {
-            w.write_record([
+            let mut fields = vec![
                 level.to_string(),
                 r.suite.clone(),
                 r.task_index.map(|t| t.to_string()).unwrap_or_default(),
@@ -139,7 +154,12 @@ impl Summary {
                 self.run.protocol.clone(),
                 self.run.protocol_hash.clone(),
                 self.run.git_revision.clone(),
-            ])?;
+            ];
+            if shifted {
+                let show = |v: Option<usize>| v.map(|n| n.to_string()).unwrap_or_default();
+                fields.extend([show(r.prompted_goal_reached), show(r.prompted_goal_trials)]);
+            }
+            w.write_record(&fields)?;
         }
         Ok(String::from_utf8(w.into_inner()?)?)
     }
@@ -169,7 +189,8 @@ impl Summary {
         }
         if let Some(k) = run.instruction_shift {
             let at = md.find("\n\n| suite |").expect("table header");
-            md.insert_str(at, &format!("\n- instructions: shifted by {k}: task t prompted with task (t + {k}) mod n's, n the suite's tasks (success is still t's own goal)"));
+            md.insert_str(at, &format!("\n- instructions: shifted by {k}: task t prompted with task (t + {k}) mod n's, n the suite's tasks (success is still t's own goal; the last column: the prompted task's goal reached, of the episodes whose scene has its objects)"));
+            md = md.replace("| infra failures |\n|---|---|---:|---:|---:|---|---:|\n", "| infra failures | prompted task's goal |\n|---|---|---:|---:|---:|---|---:|---:|\n");
         }
         for (level, r) in self.rows() {
             let task = match (level, r.task_index) {
@@ -177,9 +198,13 @@ impl Summary {
                 _ => format!("**{level}**"),
             };
             md.push_str(&format!(
-                "| {} | {} | {} | {} | {:.1} | {:.1}–{:.1} | {} |\n",
+                "| {} | {} | {} | {} | {:.1} | {:.1}–{:.1} | {} |",
                 r.suite, task, r.successes, r.trials, r.success_pct, r.wilson_low_pct, r.wilson_high_pct, r.infra_failures
             ));
+            if run.instruction_shift.is_some() {
+                md.push_str(&format!(" {} / {} |", r.prompted_goal_reached.unwrap_or(0), r.prompted_goal_trials.unwrap_or(0)));
+            }
+            md.push('\n');
         }
         md
     }
