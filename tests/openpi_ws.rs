@@ -108,10 +108,20 @@ fn openpis_client_gets_chunks_from_our_server_and_bad_frames_get_openpis_error_p
     assert_eq!(report["new_connection_repeats_first"], true, "the bad frames left the server serving: {report}");
 
     let error = |name: &str| (report["errors"][name][0].as_str().unwrap().to_string(), report["errors"][name][1].as_u64());
-    for (name, says) in [("float_image", "uint8"), ("no_state", "no observation/state"), ("truncated", "msgpack"), ("text_frame", "binary msgpack")] {
+    for (name, says, close) in [
+        ("float_image", "uint8", 1011),
+        ("no_state", "no observation/state", 1011),
+        ("truncated", "msgpack", 1011),
+        ("text_frame", "binary msgpack", 1011),
+        ("nan_state", "observation/state: entry 2 is NaN", 1011),
+        ("empty_image", "a 0x224 image", 1011),
+        ("long_prompt", "more than the 4096 a prompt may have", 1011),
+        // 27 MB: past the 16 MiB message limit, refused before its payload is read.
+        ("huge_image", "more than this server's 16777216", 1009),
+    ] {
         let (text, code) = error(name);
         assert!(text.contains(says), "{name}: the error text {text:?} should say {says:?}");
-        assert_eq!(code, Some(1011), "{name}: openpi closes with 1011 after the error text");
+        assert_eq!(code, Some(close), "{name}: close code after the error text");
     }
     assert_eq!(report["healthz"], serde_json::json!([200, "OK\n"]));
     drop(server);
@@ -121,6 +131,15 @@ fn openpis_client_gets_chunks_from_our_server_and_bad_frames_get_openpis_error_p
     let reply = probe(&Server::geopredict(), &["--once"]);
     let error = reply["error"].as_str().unwrap_or_else(|| panic!("GeoPredict answered a request without keypoints: {reply}"));
     assert!(error.contains("geopredict/keypoints") && error.contains("serve a pi0 checkpoint"), "{error}");
+
+    // `--api-key` (here from GEOPREDICT_API_KEY): openpi's client with the key is served, a
+    // handshake without it or with another gets HTTP 401.
+    let mut cmd = Command::new(bin());
+    cmd.args(["serve", "--host", "127.0.0.1", "--port", "0", "--policy", "pi0", "--checkpoint", golden.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap(), "--no-normalize"]);
+    cmd.env("GEOPREDICT_API_KEY", "s3cret");
+    let keyed = Server::start(cmd, "on ws://127.0.0.1:");
+    let report = probe(&keyed, &["--api-key", "s3cret"]);
+    assert_eq!(report, serde_json::json!({"without_key": 401, "wrong_key": 401, "right_key": 101, "with_key_shape": [50, 7]}));
 }
 
 #[test]
@@ -199,6 +218,19 @@ fn our_client_sends_openpis_libero_request_and_a_failing_server_makes_infra_reco
     assert_eq!(recs[0]["failure_kind"], "infra", "{}", recs[0]);
     let error = recs[0]["error"].as_str().unwrap();
     assert!(error.contains("test server told to fail"), "the server's message is kept: {error}");
+    drop(failing);
+
+    // A server whose chunk holds a NaN: never executed; the episode is an infra failure that
+    // names the server and the bad entry.
+    let nan = Server::python(&log, &["--nan-after", "1"]);
+    let out = tmp.path().join("nan");
+    let url = nan.url();
+    let run = eval(&run_args(out.to_str().unwrap(), &url, "10"));
+    assert!(!run.status.success());
+    let recs = records(&out);
+    assert_eq!(recs[0]["failure_kind"], "infra", "{}", recs[0]);
+    let error = recs[0]["error"].as_str().unwrap();
+    assert!(error.contains(&url) && error.contains("not finite") && error.contains("step 3, dimension 2"), "{error}");
 }
 
 #[test]

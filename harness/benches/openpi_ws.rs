@@ -53,7 +53,16 @@ fn latency(policy: &mut dyn Policy, n: usize) -> f64 {
 fn start_server(policy: Box<dyn Policy>, max_batch: usize) -> String {
     let listener = TcpListener::bind("127.0.0.1:0").unwrap();
     let url = format!("ws://{}", listener.local_addr().unwrap());
-    let settings = ServeSettings { max_batch, batch_wait: Duration::from_millis(5), metadata: rmpv::Value::Map(vec![]), needs_keypoints: true };
+    let settings = ServeSettings {
+        max_batch,
+        batch_wait: Duration::from_millis(5),
+        metadata: rmpv::Value::Map(vec![]),
+        needs_keypoints: true,
+        api_key: None,
+        max_connections: 64,
+        idle_timeout: Duration::from_secs(300),
+        max_message_bytes: 16 << 20,
+    };
     std::thread::spawn(move || serve(policy, listener, settings));
     url
 }

@@ -67,7 +67,7 @@ pub enum Command {
     },
     /// Serve a policy over openpi's websocket protocol (what openpi's LIBERO client and
     /// `--policy ws://HOST:PORT` speak), with GET /healthz and batching of concurrent requests.
-    Serve(ServeArgs),
+    Serve(crate::openpi_ws::server::ServeArgs),
     /// Env-steps/s of geopredict-eval (zero policy) beside a plain Python loop, 1 and 2 processes.
     Bench(BenchArgs),
     /// Policy tools.
@@ -129,39 +129,6 @@ pub enum PolicyCommand {
         #[arg(required = true, num_args = 1..)]
         text: Vec<String>,
     },
-}
-
-#[derive(Debug, Clone, Args)]
-pub struct ServeArgs {
-    /// `pi0`, `geopredict` (both need --checkpoint) or `zero`.
-    #[arg(long, default_value = "geopredict")]
-    pub policy: String,
-    /// Checkpoint folder (config.json, safetensors, norm_stats.json, tokenizer), as `--policy
-    /// pi0|geopredict --checkpoint` of a run takes it.
-    #[arg(long)]
-    pub checkpoint: Option<PathBuf>,
-    /// SentencePiece tokenizer when the checkpoint folder has none.
-    #[arg(long)]
-    pub tokenizer: Option<PathBuf>,
-    /// Serve a checkpoint without norm_stats.json (test weights).
-    #[arg(long)]
-    pub no_normalize: bool,
-    /// Address to listen on.
-    #[arg(long, default_value = "0.0.0.0")]
-    pub host: String,
-    /// Port (openpi's default is 8000; 0 picks a free one and prints it).
-    #[arg(long, default_value_t = 8000)]
-    pub port: u16,
-    /// Requests from different clients batched into one policy call at most (1: no batching).
-    #[arg(long, default_value_t = 8)]
-    pub max_batch: usize,
-    /// Milliseconds the policy waits for more requests after the first of a batch.
-    #[arg(long, default_value_t = 5)]
-    pub batch_wait_ms: u64,
-    /// Standard deviation of the sampler's initial noise, as for a run (1 = pi0's N(0, 1);
-    /// 0 deterministic); sent to clients in the metadata.
-    #[arg(long, default_value_t = 1.0)]
-    pub noise_scale: f32,
 }
 
 #[derive(Debug, Clone, Args)]
@@ -456,14 +423,6 @@ pub struct RunSpec {
     pub robocasa: Option<crate::robocasa::RoboCasaRun>,
 }
 
-/// Refuses a `--noise-scale` that is negative or not finite (runs and `serve` alike).
-pub fn check_noise_scale(scale: f32) -> Result<()> {
-    if !(scale.is_finite() && scale >= 0.0) {
-        bail!("--noise-scale must be a finite number >= 0 (1 is pi0's sampler, 0 deterministic); got {scale}");
-    }
-    Ok(())
-}
-
 /// Refuses expert settings outside their ranges, in one line each.
 fn check_expert_settings(e: &ExpertSettings) -> Result<()> {
     if !(e.gain > 0.0 && e.gain <= 1.0) {
@@ -625,7 +584,7 @@ impl RunArgs {
             }
             protocol.cameras.clear();
         }
-        check_noise_scale(noise_scale)?;
+        crate::run::check_noise_scale(noise_scale)?;
         if noise_scale != 1.0 && !(policy == "pi0" || policy == "geopredict") {
             bail!("--noise-scale is for --policy pi0|geopredict (a served policy samples its own noise)");
         }

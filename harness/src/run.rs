@@ -56,6 +56,14 @@ pub fn make_policy(spec: &RunSpec) -> Result<(Box<dyn Policy>, Option<String>)> 
     Ok((policy, None))
 }
 
+/// Refuses a `--noise-scale` that is negative or not finite (runs and `serve` alike).
+pub fn check_noise_scale(scale: f32) -> Result<()> {
+    if !(scale.is_finite() && scale >= 0.0) {
+        bail!("--noise-scale must be a finite number >= 0 (1 is pi0's sampler, 0 deterministic); got {scale}");
+    }
+    Ok(())
+}
+
 /// An in-process policy: `zero`, `zero-predicting`, or a `pi0` / `geopredict` checkpoint.
 pub fn load_policy(
     name: &str,

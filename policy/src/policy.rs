@@ -135,6 +135,7 @@ pub fn model_inputs(cfg: &Config, norm_stats: Option<&NormStats>, tokenizer: Opt
         for obs in batch {
             match obs.images.iter().find(|im| &im.key == key) {
                 Some(im) => {
+                    anyhow::ensure!(im.height > 0 && im.width > 0, "image {key} is {}x{}: an image needs pixels", im.height, im.width);
                     anyhow::ensure!(im.rgb.len() == im.height * im.width * 3, "image {key}: {} bytes for {}x{}x3", im.rgb.len(), im.height, im.width);
                     data.extend(image_to_model(&im.rgb, im.height, im.width, size));
                     mask.push(true);
@@ -154,6 +155,7 @@ pub fn model_inputs(cfg: &Config, norm_stats: Option<&NormStats>, tokenizer: Opt
         let (t, m) = prompt_tokens(tokenizer, &obs.prompt, cfg.max_token_len)?;
         ids.extend(t);
         token_mask.push(m);
+        anyhow::ensure!(obs.state.len() <= cfg.action_dim, "the state has {} values; this model reads at most {} (its action_dim)", obs.state.len(), cfg.action_dim);
         let mut s = obs.state.clone();
         if let Some(ns) = norm_stats {
             ns.state.normalize(&mut s);

@@ -51,6 +51,36 @@ pub struct Tokenizer {
     vocab_size: usize,
 }
 
+/// A mergeable adjacent pair in [`Tokenizer::encode`]'s queue: the highest score first, the
+/// leftmost on ties (SentencePiece's order), `len` the merged piece's length in bytes when
+/// queued.
+struct Candidate {
+    score: f32,
+    left: usize,
+    right: usize,
+    len: usize,
+}
+
+impl PartialEq for Candidate {
+    fn eq(&self, other: &Self) -> bool {
+        self.cmp(other) == std::cmp::Ordering::Equal
+    }
+}
+
+impl Eq for Candidate {}
+
+impl PartialOrd for Candidate {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Candidate {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.score.total_cmp(&other.score).then_with(|| other.left.cmp(&self.left))
+    }
+}
+
 /// openpi's cleaning: strip, `_` → space, newline → space.
 pub fn clean_prompt(prompt: &str) -> String {
     prompt.trim().replace(['_', '\n'], " ")
@@ -282,34 +312,57 @@ impl Tokenizer {
     }
 
     /// Token ids of `text` exactly as SentencePiece's `encode(text)` gives them (no BOS/EOS).
+    ///
+    /// SentencePiece's own algorithm (`bpe_model.cc`): the symbols form a linked list and every
+    /// mergeable adjacent pair waits in a priority queue by (score, leftmost); a popped pair
+    /// whose sides have changed since it was queued is skipped. Each merge queues at most two
+    /// new pairs, so a text of n characters costs O(n log n), where rescanning every pair per
+    /// merge cost O(n^2) (a 50,000-character prompt took 31 s that way).
     pub fn encode(&self, text: &str) -> Vec<u32> {
-        let mut syms = self.symbols(&self.normalize(text));
+        let norm = self.normalize(text);
+        let mut syms = self.symbols(&norm);
+        let n = syms.len();
+        // Neighbours in the list; `usize::MAX` marks an end. A merged-away symbol is emptied.
+        let mut prev: Vec<usize> = (0..n).map(|i| i.wrapping_sub(1)).collect();
+        let mut next: Vec<usize> = (1..=n).map(|i| if i == n { usize::MAX } else { i }).collect();
+        let mut queue = std::collections::BinaryHeap::new();
+        let push = |queue: &mut std::collections::BinaryHeap<Candidate>, syms: &[(String, bool)], left: usize, right: usize| {
+            if right == usize::MAX || syms[left].1 || syms[right].1 {
+                return;
+            }
+            let cat = format!("{}{}", syms[left].0, syms[right].0);
+            if let Some(&(_, score, _)) = self.pieces.get(&cat) {
+                queue.push(Candidate { score, left, right, len: cat.len() });
+            }
+        };
+        for i in 0..n.saturating_sub(1) {
+            push(&mut queue, &syms, i, i + 1);
+        }
         // Unused pieces formed by a merge, and the two symbols they were made from.
         let mut rev_merge: HashMap<String, (String, String)> = HashMap::new();
-        loop {
-            let mut best: Option<(usize, f32)> = None;
-            for i in 0..syms.len().saturating_sub(1) {
-                if syms[i].1 || syms[i + 1].1 {
-                    continue;
-                }
-                let cat = format!("{}{}", syms[i].0, syms[i + 1].0);
-                if let Some(&(_, score, _)) = self.pieces.get(&cat) {
-                    if best.is_none_or(|(_, s)| score > s) {
-                        best = Some((i, score));
-                    }
-                }
+        while let Some(Candidate { left, right, len, .. }) = queue.pop() {
+            // Stale: a side was merged into something else since (symbols only grow).
+            if syms[left].0.is_empty() || syms[right].0.is_empty() || syms[left].0.len() + syms[right].0.len() != len {
+                continue;
             }
-            let Some((i, _)) = best else { break };
-            let (right, _) = syms.remove(i + 1);
-            let left = std::mem::take(&mut syms[i].0);
-            let merged = format!("{left}{right}");
+            let r = std::mem::take(&mut syms[right].0);
+            let l = std::mem::take(&mut syms[left].0);
+            let merged = format!("{l}{r}");
             if self.pieces.get(&merged).is_some_and(|p| p.2 == UNUSED) {
-                rev_merge.insert(merged.clone(), (left, right));
+                rev_merge.insert(merged.clone(), (l, r));
             }
-            syms[i].0 = merged;
+            syms[left].0 = merged;
+            next[left] = next[right];
+            if next[right] != usize::MAX {
+                prev[next[right]] = left;
+            }
+            if prev[left] != usize::MAX {
+                push(&mut queue, &syms, prev[left], left);
+            }
+            push(&mut queue, &syms, left, next[left]);
         }
-        let mut out = Vec::with_capacity(syms.len());
-        for (s, _) in &syms {
+        let mut out = Vec::with_capacity(n);
+        for (s, _) in syms.iter().filter(|(s, _)| !s.is_empty()) {
             self.emit(s, &rev_merge, &mut out);
         }
         out
@@ -492,6 +545,72 @@ mod tests {
         assert_ne!(tok.encode("the"), the);
         // An unknown word still tokenizes (characters, then bytes).
         assert!(tok.encode("zebra!").len() >= 5);
+    }
+
+    /// The merge loop as first written here: rescan every adjacent pair for the best merge,
+    /// O(n^2). Kept only as the reference the queue-based `encode` must agree with.
+    fn encode_by_rescanning(tok: &Tokenizer, text: &str) -> Vec<u32> {
+        let mut syms = tok.symbols(&tok.normalize(text));
+        let mut rev_merge: HashMap<String, (String, String)> = HashMap::new();
+        loop {
+            let mut best: Option<(usize, f32)> = None;
+            for i in 0..syms.len().saturating_sub(1) {
+                if syms[i].1 || syms[i + 1].1 {
+                    continue;
+                }
+                if let Some(&(_, score, _)) = tok.pieces.get(&format!("{}{}", syms[i].0, syms[i + 1].0)) {
+                    if best.is_none_or(|(_, s)| score > s) {
+                        best = Some((i, score));
+                    }
+                }
+            }
+            let Some((i, _)) = best else { break };
+            let (right, _) = syms.remove(i + 1);
+            let left = std::mem::take(&mut syms[i].0);
+            let merged = format!("{left}{right}");
+            if tok.pieces.get(&merged).is_some_and(|p| p.2 == UNUSED) {
+                rev_merge.insert(merged.clone(), (left, right));
+            }
+            syms[i].0 = merged;
+        }
+        let mut out = Vec::new();
+        for (s, _) in &syms {
+            tok.emit(s, &rev_merge, &mut out);
+        }
+        out
+    }
+
+    #[test]
+    fn the_merge_queue_gives_what_rescanning_gives() {
+        let texts: Vec<String> = ["pick up the alphabet soup and place it in the basket", "put the bowl on the plate", "open the top drawer of the cabinet"]
+            .map(String::from)
+            .to_vec();
+        let models = [Tokenizer::from_bytes(&tiny_model_bytes()).unwrap(), Tokenizer::from_bytes(&vocabulary_model(&texts)).unwrap()];
+        // Random texts from the models' characters, words and noise, seeded: ties, repeats
+        // ("aaaa"), spaces and bytes the vocabulary lacks.
+        let alphabet: Vec<&str> = vec!["pick", " ", "up", "the", "bowl", "a", "p", "l", "e", "t", "  ", "é", "_", "\n", "o", "w", "soup", "basket", "x", "9"];
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut rand = |n: usize| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % n as u64) as usize
+        };
+        let mut checked = 0;
+        for _ in 0..2000 {
+            let len = rand(40);
+            let text: String = (0..len).map(|_| alphabet[rand(alphabet.len())]).collect();
+            for tok in &models {
+                assert_eq!(tok.encode(&text), encode_by_rescanning(tok, &text), "{text:?}");
+                checked += 1;
+            }
+        }
+        assert_eq!(checked, 4000);
+        // Long texts too (the rescanning reference is quadratic, so a few thousand characters).
+        let long = texts.join(" ").repeat(30);
+        for tok in &models {
+            assert_eq!(tok.encode(&long), encode_by_rescanning(tok, &long));
+        }
     }
 
     #[test]

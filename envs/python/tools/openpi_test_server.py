@@ -4,13 +4,15 @@
 and answers a zero action chunk. tests/openpi_ws.rs points `--policy ws://..` at it.
 
     .venv/openpi-client/bin/python envs/python/tools/openpi_test_server.py --log FILE \
-        [--port P] [--api-key KEY] [--fail-after N] [--drop-at N] [--dump DIR] [--horizon 50] [--action-dim 7]
+        [--port P] [--api-key KEY] [--fail-after N] [--drop-at N] [--nan-after N] [--dump DIR] [--horizon 50] [--action-dim 7]
 
 Prints `listening on PORT` once it accepts connections. `--fail-after N` answers the
 (N+1)-th request and later ones as openpi's server answers an exception: the traceback as a
 text frame, then close code 1011. `--dump DIR` writes the first request's images as raw bytes,
 `DIR/observation_image.rgb` and `DIR/observation_wrist_image.rgb`. `--drop-at N` drops the TCP
 connection instead of answering the N-th request (once), as a crashed proxy or server would.
+`--nan-after N` answers the (N+1)-th request and later ones with a chunk holding a NaN, as a
+diverged model would.
 """
 
 import argparse
@@ -39,6 +41,7 @@ def main():
     ap.add_argument("--fail-after", type=int)
     ap.add_argument("--dump")
     ap.add_argument("--drop-at", type=int)
+    ap.add_argument("--nan-after", type=int)
     ap.add_argument("--port", type=int, default=0)
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--action-dim", type=int, default=7)
@@ -69,6 +72,8 @@ def main():
                 ws.close(websockets.frames.CloseCode.INTERNAL_ERROR, "Internal server error. Traceback included in previous frame.")
                 return
             actions = np.zeros((args.horizon, args.action_dim), dtype=np.float32)
+            if args.nan_after is not None and served[0] > args.nan_after:
+                actions[3, 2] = np.nan
             ws.send(packer.pack({"actions": actions, "server_timing": {"infer_ms": 0.0}}))
 
     with websockets.sync.server.serve(handler, "127.0.0.1", args.port, compression=None, max_size=None,

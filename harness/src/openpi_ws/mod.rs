@@ -27,6 +27,14 @@ pub const SEED_KEY: &str = "noise_seed";
 pub const KEYPOINTS_KEY: &str = "geopredict/keypoints";
 pub const HISTORY_KEY: &str = "geopredict/keypoint_history";
 
+/// Longest prompt a request may carry, in characters. LIBERO's and RoboCasa's instructions are
+/// under 100; the bound keeps one request's tokenizer work small. Tokens past the model's
+/// `max_token_len` are then cut, as openpi's tokenizer cuts them.
+pub const MAX_PROMPT_CHARS: usize = 4096;
+/// Largest image side a request may carry: any size in 1..=1024 is resized (with padding) to
+/// the model's, as openpi's LIBERO client sends 224 x 224.
+pub const MAX_IMAGE_SIDE: usize = 1024;
+
 fn flat(points: &[[f32; 3]]) -> Vec<f32> {
     points.iter().flatten().copied().collect()
 }
@@ -52,7 +60,15 @@ pub fn request(obs: &PolicyObservation) -> Value {
 
 fn points(a: &NdArray, what: &str) -> Result<Vec<[f32; 3]>> {
     anyhow::ensure!(a.shape.last() == Some(&3), "{what} must have shape [.., 3], has {:?}", a.shape);
-    Ok(a.to_f32()?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+    Ok(finite(a.to_f32().with_context(|| format!("request key {what}"))?, what)?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+/// `values` when every one is finite; else an error naming the key and the first bad entry.
+fn finite(values: Vec<f32>, key: &str) -> Result<Vec<f32>> {
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        anyhow::bail!("request key {key}: entry {i} is {} (every value must be finite)", values[i]);
+    }
+    Ok(values)
 }
 
 /// A request as [`request`] (or openpi's LIBERO client) writes it; `default_seed` when it
@@ -64,13 +80,21 @@ pub fn parse_request(v: &Value, default_seed: u64) -> Result<PolicyObservation> 
         let Some(img) = get(v, wire_key) else { continue };
         let a = as_ndarray(img).with_context(|| format!("request key {wire_key}"))?;
         anyhow::ensure!(a.shape.len() == 3 && a.shape[2] == 3, "request key {wire_key}: expected an [H, W, 3] uint8 image, got shape {:?}", a.shape);
+        anyhow::ensure!(
+            (1..=MAX_IMAGE_SIDE).contains(&a.shape[0]) && (1..=MAX_IMAGE_SIDE).contains(&a.shape[1]),
+            "request key {wire_key}: a {}x{} image; each side must be 1..={MAX_IMAGE_SIDE} pixels (the policy resizes to its own size; send at most {MAX_IMAGE_SIDE} x {MAX_IMAGE_SIDE}, as openpi's LIBERO client sends 224 x 224)",
+            a.shape[0],
+            a.shape[1]
+        );
         let rgb = a.to_u8().with_context(|| format!("request key {wire_key}"))?.to_vec();
         images.push(PolicyImage { key: key.into(), height: a.shape[0], width: a.shape[1], rgb });
     }
     anyhow::ensure!(!images.is_empty(), "the request has no image: expected {} and {}", IMAGE_KEYS[0].1, IMAGE_KEYS[1].1);
     let state = get(v, STATE_KEY).with_context(|| format!("the request has no {STATE_KEY}"))?;
-    let state = as_ndarray(state).and_then(|a| a.to_f32()).with_context(|| format!("request key {STATE_KEY}"))?;
+    let state = finite(as_ndarray(state).and_then(|a| a.to_f32()).with_context(|| format!("request key {STATE_KEY}"))?, STATE_KEY)?;
     let prompt = get(v, PROMPT_KEY).and_then(Value::as_str).with_context(|| format!("the request has no {PROMPT_KEY} string"))?.to_string();
+    let chars = prompt.chars().count();
+    anyhow::ensure!(chars <= MAX_PROMPT_CHARS, "request key {PROMPT_KEY}: {chars} characters, more than the {MAX_PROMPT_CHARS} a prompt may have (send the task's instruction)");
     let noise_seed = match get(v, SEED_KEY) {
         Some(s) => as_u64(s).with_context(|| format!("request key {SEED_KEY}"))?,
         None => default_seed,
@@ -112,11 +136,23 @@ pub fn response(out: &PolicyOutput, timing: ServerTiming) -> Value {
     ])
 }
 
-/// The action chunk `[H][D]` of a response.
+/// The action chunk `[H][D]` of a response; a non-finite action is an error, never a chunk.
 pub fn parse_response(v: &Value) -> Result<Vec<Vec<f32>>> {
     let a = as_ndarray(get(v, "actions").context("the response has no `actions`")?).context("response key actions")?;
     anyhow::ensure!(a.shape.len() == 2 && a.shape[1] > 0, "response key actions: expected an [H, D] array, got shape {:?}", a.shape);
-    Ok(a.to_f32()?.chunks(a.shape[1]).map(<[_]>::to_vec).collect())
+    let chunk: Vec<Vec<f32>> = a.to_f32()?.chunks(a.shape[1]).map(<[_]>::to_vec).collect();
+    check_finite_chunk(&chunk)?;
+    Ok(chunk)
+}
+
+/// Refuses a chunk holding NaN or infinity: such actions must never reach a robot or simulator.
+pub fn check_finite_chunk(actions: &[Vec<f32>]) -> Result<()> {
+    for (step, a) in actions.iter().enumerate() {
+        if let Some(dim) = a.iter().position(|v| !v.is_finite()) {
+            anyhow::bail!("the action chunk is not finite: step {step}, dimension {dim} is {}", a[dim]);
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -165,6 +201,32 @@ mod tests {
         );
         assert!(format!("{:#}", parse_request(&float_image, 0).unwrap_err()).contains("expected a uint8 array"));
         assert!(parse_request(&Value::from(3), 0).unwrap_err().to_string().contains("not a map"));
+    }
+
+    #[test]
+    fn non_finite_values_oversized_images_and_long_prompts_are_refused_by_name() {
+        let mut obs = observation();
+        obs.state[5] = f32::NAN;
+        assert_eq!(parse_request(&request(&obs), 0).unwrap_err().to_string(), "request key observation/state: entry 5 is NaN (every value must be finite)");
+        let mut obs = observation();
+        obs.keypoint_history[1][2][0] = f32::INFINITY;
+        assert!(format!("{:#}", parse_request(&request(&obs), 0).unwrap_err()).contains("geopredict/keypoint_history: entry 30 is inf"));
+        let mut obs = observation();
+        obs.images[1] = PolicyImage { key: "left_wrist_0_rgb".into(), height: 1, width: MAX_IMAGE_SIDE + 1, rgb: vec![0; (MAX_IMAGE_SIDE + 1) * 3] };
+        assert!(parse_request(&request(&obs), 0).unwrap_err().to_string().contains("observation/wrist_image: a 1x1025 image"));
+        let mut obs = observation();
+        obs.prompt = "é".repeat(MAX_PROMPT_CHARS);
+        assert!(parse_request(&request(&obs), 0).is_ok(), "the limit counts characters, not bytes");
+        obs.prompt.push('x');
+        assert!(parse_request(&request(&obs), 0).unwrap_err().to_string().contains("4097 characters"));
+    }
+
+    #[test]
+    fn a_non_finite_chunk_is_an_error_never_actions() {
+        let mut out = PolicyOutput { actions: vec![vec![0.5; 7]; 3], predictions: None };
+        out.actions[2][4] = f32::NEG_INFINITY;
+        let v = wire::decode(&wire::encode(&response(&out, ServerTiming::default()))).unwrap();
+        assert_eq!(parse_response(&v).unwrap_err().to_string(), "the action chunk is not finite: step 2, dimension 4 is -inf");
     }
 
     #[test]

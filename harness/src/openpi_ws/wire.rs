@@ -23,13 +23,14 @@ impl NdArray {
         Self { dtype: "<f4".into(), shape, data: values.iter().flat_map(|v| v.to_le_bytes()).collect() }
     }
 
-    fn elements(&self) -> usize {
-        self.shape.iter().product()
+    /// The element count its shape claims; a product past `usize` is refused, not wrapped.
+    fn elements(&self) -> Result<usize> {
+        self.shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)).with_context(|| format!("array shape {:?} claims more elements than memory holds", self.shape))
     }
 
     /// The values as f32, from any little-endian float or integer dtype.
     pub fn to_f32(&self) -> Result<Vec<f32>> {
-        let n = self.elements();
+        let n = self.elements()?;
         let width = match self.dtype.as_str() {
             "<f4" | "<i4" | "<u4" => 4,
             "<f8" | "<i8" | "<u8" => 8,
@@ -37,7 +38,7 @@ impl NdArray {
             "|u1" | "|i1" | "|b1" => 1,
             other => bail!("unsupported dtype {other:?} (expected a little-endian number type such as <f4)"),
         };
-        ensure!(self.data.len() == n * width, "array of shape {:?} and dtype {} has {} bytes, expected {}", self.shape, self.dtype, self.data.len(), n * width);
+        ensure!(n.checked_mul(width) == Some(self.data.len()), "array of shape {:?} and dtype {} has {} bytes, expected {}", self.shape, self.dtype, self.data.len(), n * width);
         let c = self.data.chunks_exact(width);
         Ok(match self.dtype.as_str() {
             "<f4" => c.map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
@@ -57,7 +58,7 @@ impl NdArray {
     /// The bytes of a `uint8` array.
     pub fn to_u8(&self) -> Result<&[u8]> {
         ensure!(self.dtype == "|u1", "expected a uint8 array (dtype |u1), got dtype {}", self.dtype);
-        ensure!(self.data.len() == self.elements(), "uint8 array of shape {:?} has {} bytes", self.shape, self.data.len());
+        ensure!(self.data.len() == self.elements()?, "uint8 array of shape {:?} has {} bytes", self.shape, self.data.len());
         Ok(&self.data)
     }
 }
