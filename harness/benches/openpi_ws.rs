@@ -90,7 +90,7 @@ fn throughput(url: &str, clients: usize, per_client: usize) -> f64 {
 fn main() {
     let root = geopredict_envs::pyenv::project_root();
     let ckpt = std::env::args().skip(1).find(|a| !a.starts_with("--")).map(PathBuf::from).unwrap_or_else(|| root.join("checkpoints/geopredict-small-libero-object"));
-    let load = || load_policy("geopredict", Some(&ckpt), None, false, false).unwrap();
+    let load = || load_policy("geopredict", Some(&ckpt), None, false, false, 1.0).unwrap();
     let reps = 30;
     println!("policy: geopredict {}", ckpt.display());
 
