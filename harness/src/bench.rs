@@ -15,18 +15,51 @@
 //! `--rerun-max` keeps this bench's share of the default 3 recordings per 50-trial task
 //! (rounded up), so recordings weigh on it as on a full suite.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
-use geopredict_envs::pyenv::{self, PythonEnv};
+use geopredict_envs::pyenv::{self, PythonEnv, Stack};
 use serde::{Deserialize, Serialize};
 
-use crate::cli::BenchArgs;
-use clap::Parser;
+use clap::{Args, Parser};
 use crate::records::EpisodeRecord;
+
+/// `geopredict-eval bench`: what it measures and where it writes.
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    #[arg(long, default_value = "libero-object")]
+    pub suite: String,
+    #[arg(long, default_value_t = 0)]
+    pub task: usize,
+    /// Episodes per measurement (init states 0..N-1); split across processes.
+    #[arg(long, default_value_t = 10)]
+    pub episodes: usize,
+    /// Policy steps per episode (after the 10 wait steps).
+    #[arg(long, default_value_t = 60)]
+    pub steps: usize,
+    /// Rounds; each round runs every configuration once, interleaved.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
+    /// The trained policy measured beside the zero policy (run with `--noise-scale 0`, as the
+    /// README's main command runs it).
+    #[arg(long, default_value = "checkpoints/geopredict-small-libero-object-3seeds")]
+    pub checkpoint: PathBuf,
+    #[arg(long, default_value = "reference")]
+    pub stack: Stack,
+    /// Where to write bench.json (default: results/bench_<UTC time>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// The flags of a run, parsed as the CLI's top level parses them (it flattens [`RunArgs`]).
+#[derive(Debug, clap::Parser)]
+struct RunFlags {
+    #[command(flatten)]
+    run: crate::spec::RunArgs,
+}
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Measurement {
@@ -234,7 +267,7 @@ fn harness(
         Some(c) => flags.extend(["--policy=geopredict".into(), format!("--checkpoint={}", c.display()), "--noise-scale=0".into()]),
         None => flags.push("--policy=zero".into()),
     }
-    let run_args = crate::cli::Cli::try_parse_from(&flags).context("bench flags")?.run;
+    let run_args = RunFlags::try_parse_from(&flags).context("bench flags")?.run;
     let spec = run_args.lower()?;
     let eval = crate::run::evaluate(&spec, Arc::new(AtomicBool::new(false)), false)?;
     let end = crate::stamp::unix_now_f64();

@@ -24,6 +24,7 @@ pub mod report;
 pub mod robocasa;
 pub mod run;
 pub mod shard;
+pub mod spec;
 pub mod stamp;
 pub mod summary;
 pub mod train;

@@ -144,7 +144,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
     }
 }
 
-fn evaluate(spec: &geopredict_harness::cli::RunSpec) -> Result<ExitCode> {
+fn evaluate(spec: &geopredict_harness::spec::RunSpec) -> Result<ExitCode> {
     let interrupted = Arc::new(AtomicBool::new(false));
     let flag = interrupted.clone();
     ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))?;

@@ -175,9 +175,9 @@ pub fn run(args: &PreflightArgs) -> Result<Outcome> {
     let protocol = Protocol::load(&args.protocol)?;
     let suites = resolve_suites(&args.suite)?;
     let num_tasks = suites.iter().map(|s| s.tasks).min().unwrap_or(0);
-    let tasks = crate::cli::parse_tasks(&args.tasks, num_tasks)?;
+    let tasks = crate::spec::parse_tasks(&args.tasks, num_tasks)?;
     let available = match &args.init_states {
-        Some(p) => crate::cli::npy_rows(p)?,
+        Some(p) => crate::spec::npy_rows(p)?,
         None => suites.iter().map(|s| s.init_states).min().unwrap_or(0),
     };
     if args.first_trial >= available {

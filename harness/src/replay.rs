@@ -84,7 +84,7 @@ fn observation_at(ep: &Episode, t: usize) -> Observation {
 
 pub fn run(args: &ReplayArgs) -> Result<Vec<EpisodeReplay>> {
     let protocol = Protocol::load(&args.protocol)?;
-    let init = crate::cli::parse_tasks(&args.init, usize::MAX).context("--init")?;
+    let init = crate::spec::parse_tasks(&args.init, usize::MAX).context("--init")?;
     let mut policy = crate::run::load_policy(&args.policy, args.checkpoint.as_deref(), args.tokenizer.as_deref(), false, false, 1.0)?;
     let replan = protocol.replan_steps;
     let mut csv = match &args.csv {

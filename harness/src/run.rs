@@ -9,7 +9,7 @@ use anyhow::{bail, Context, Result};
 use geopredict_envs::pyenv;
 use geopredict_policy::{Pi0Policy, Policy, ZeroPolicy};
 
-use crate::cli::RunSpec;
+use crate::spec::RunSpec;
 use crate::openpi_ws::client::RemotePolicy;
 use crate::dataset::{DatasetInfo, DatasetWriter};
 use crate::orchestrator::{plan_episodes, Actor, EpisodePlan, Orchestrator};

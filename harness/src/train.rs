@@ -320,7 +320,7 @@ struct TrainData {
 }
 
 fn load_data(args: &TrainArgs, cfg: &TrainConfig, protocol: &Protocol, model_size: usize) -> Result<TrainData> {
-    let init = crate::cli::parse_tasks(&cfg.data.init_states, usize::MAX).context("data.init_states")?;
+    let init = crate::spec::parse_tasks(&cfg.data.init_states, usize::MAX).context("data.init_states")?;
     let mut jobs = Vec::new();
     for dir in &args.data {
         let info = read_info(dir)?;
