@@ -50,6 +50,24 @@ fn rerun_all_writes_an_rrd_the_viewer_reads_with_every_stream() {
         let column = format!("{entity}@{component}:");
         assert!(printed.contains(&column), "{column} in the recording:\n{}", &printed[..printed.len().min(4000)]);
     }
+    // The layout is in the file (a blueprint store), each view once, named for what it shows.
+    let data = rerun(&["rrd", "print", "-vvv", rrd.to_str().unwrap()]);
+    assert!(data.contains("ViewBlueprint:display_name") && data.contains("TimePanelBlueprint:play_state"), "a blueprint store in the recording");
+    for view in [
+        "scene: RGB-D points, keypoints (blue paths), predicted tracks (orange)",
+        "executed actions (dots: a new chunk starts)",
+        "policy input base_0_rgb",
+        "policy input left_wrist_0_rgb",
+        "agentview depth",
+        "agentview predicted depth",
+        "|predicted - real| depth",
+    ] {
+        assert_eq!(data.matches(view).count(), 1, "view {view:?} once in the blueprint");
+    }
+    for (entity, component) in [("/episode/summary", "TextDocument"), ("/world/scene/points", "Points3D"), ("/world/keypoints/eef", "Points3D"), ("/actions/new_chunk", "SeriesPoints")] {
+        let column = format!("{entity}@{component}:");
+        assert!(printed.contains(&column), "{column} in the recording");
+    }
     // `-vv`: chunk headers, with the time columns each chunk is indexed by.
     let headers = rerun(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
     for timeline in ["sim_step", "replan"] {

@@ -73,6 +73,10 @@ pub struct RecordingConfig {
     /// Recordings / videos kept per task (None: all).
     pub rerun_max: Option<usize>,
     pub video_max: Option<usize>,
+    /// The protocol's cameras, in order (the first is the scene camera of the layout's point
+    /// cloud and depth views), and the policy image keys they feed: what the layout names.
+    pub cameras: Vec<String>,
+    pub policy_inputs: Vec<String>,
 }
 
 /// Messages the recorder may fall behind by before `send` blocks (each step carries the
@@ -82,6 +86,60 @@ const QUEUE_CAPACITY: usize = 64;
 /// Steps of each keypoint's trail shown at a time (5 s at LIBERO's 20 Hz): logging the whole
 /// path at every step would grow a recording with the square of the episode length.
 const TRAIL_STEPS: usize = 100;
+
+/// Every this many pixels per axis the scene camera's RGB-D frame becomes a coloured point
+/// (64 x 64 points at 256 px), at each replan: the scene as the policy saw it when it chose.
+const CLOUD_STRIDE: usize = 4;
+/// Points farther than this from the camera (the background) are left out of the cloud.
+const CLOUD_MAX_DEPTH_M: f32 = 3.5;
+/// Real keypoint paths thin and blue, predicted future tracks thicker and orange: told apart
+/// at a glance without a legend.
+const REAL_PATH_COLOR: [u8; 3] = [70, 130, 230];
+const PREDICTED_COLOR: [u8; 3] = [255, 140, 0];
+/// Where the action plot marks a new chunk (actions are normalised to [-1, 1]).
+const CHUNK_MARK_Y: f64 = 1.1;
+
+/// The layout every recording opens with, sent first in its file or stream. A recording
+/// answers "why did this episode end as it did": the 3D scene is large, the task and outcome
+/// are text beside it, the policy's inputs at the replan under the cursor and real beside
+/// predicted depth are side by side, and the executed actions run under the scene with each
+/// new chunk marked. Views are never auto-added, so nothing shows twice. The time panel
+/// follows the data, so a finished file opens at its last step.
+pub fn episode_blueprint(cameras: &[String], policy_inputs: &[String]) -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::components::{PanelState, PlayState};
+    use rerun::blueprint::{Blueprint, BlueprintPanel, ContainerLike, Horizontal, SelectionPanel, Spatial2DView, Spatial3DView, TextDocumentView, TimePanel, TimeSeriesView, Vertical};
+    // The camera images and depth maps have their own views; in 3D the RGB cloud shows them.
+    let mut contents = vec!["+ /world/**".to_string()];
+    for cam in cameras {
+        for image in ["rgb", "depth", "predicted_depth"] {
+            contents.push(format!("- /world/cameras/{cam}/image/{image}"));
+        }
+    }
+    let scene = Spatial3DView::new("scene: RGB-D points, keypoints (blue paths), predicted tracks (orange)").with_origin("/world").with_contents(contents);
+    let actions = TimeSeriesView::new("executed actions (dots: a new chunk starts)").with_origin("/actions");
+    let summary = TextDocumentView::new("episode").with_origin("/episode/summary");
+    let inputs: Vec<ContainerLike> = policy_inputs.iter().map(|k| Spatial2DView::new(format!("policy input {k}")).with_origin(format!("/policy/input/{k}")).into()).collect();
+    let mut right: Vec<ContainerLike> = vec![summary.into(), Horizontal::new(inputs).into()];
+    if let Some(cam) = cameras.first() {
+        let image = format!("/world/cameras/{cam}/image");
+        right.push(
+            Horizontal::new([
+                Spatial2DView::new(format!("{cam} depth")).with_origin(image.as_str()).with_contents([format!("+ {image}/depth")]).into(),
+                Spatial2DView::new(format!("{cam} predicted depth")).with_origin(image.as_str()).with_contents([format!("+ {image}/predicted_depth")]).into(),
+                Spatial2DView::new("|predicted - real| depth").with_origin(format!("/predictions/depth_error/{cam}")).into(),
+            ])
+            .into(),
+        );
+    }
+    let shares = if right.len() == 3 { vec![1.0, 2.0, 2.0] } else { vec![1.0, 2.0] };
+    let left = Vertical::new([scene.into(), actions.into()]).with_row_shares([3.0, 1.0]);
+    Blueprint::new(Horizontal::new([left.into(), Vertical::new(right).with_row_shares(shares).into()]).with_column_shares([3.0, 2.0]))
+        .with_auto_views(false)
+        .with_auto_layout(false)
+        .with_time_panel(TimePanel::new().with_timeline("sim_step").with_play_state(PlayState::Following))
+        .with_blueprint_panel(BlueprintPanel::new().with_state(PanelState::Collapsed))
+        .with_selection_panel(SelectionPanel::new().with_state(PanelState::Collapsed))
+}
 
 /// `--rerun-max` / `--video-max`: files kept per task, `None` for `all`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -281,6 +339,10 @@ struct Rrd {
     files: Option<(PathBuf, PathBuf)>,
     trajectories: Vec<Vec<[f32; 3]>>,
     replan: i64,
+    /// The replan whose scene cloud was last logged.
+    cloud_replan: i64,
+    /// The task card, repeated under the outcome when the episode ends.
+    description: String,
     /// The latest real depth per camera, to score predicted depth against.
     last_depth: HashMap<String, Vec<f32>>,
 }
@@ -307,7 +369,9 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, 
                 let rrd = if cfg.rerun == KeepRecordings::Off || !rrd_may {
                     None
                 } else {
-                    let builder = rerun::RecordingStreamBuilder::new("geopredict-eval").recording_name(stem.as_str());
+                    let builder = rerun::RecordingStreamBuilder::new("geopredict-eval")
+                        .recording_name(stem.as_str())
+                        .with_blueprint(episode_blueprint(&cfg.cameras, &cfg.policy_inputs));
                     let (rec, files) = match &cfg.connect {
                         Some(url) => {
                             let rec = builder.connect_grpc_opts(url.clone()).with_context(|| format!("connecting to the viewer at {url}"))?;
@@ -321,8 +385,10 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, 
                             (rec, Some((partial, path)))
                         }
                     };
-                    rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description))?;
-                    Some(Rrd { rec, files, trajectories: vec![Vec::new(); 8], replan: 0, last_depth: HashMap::new() })
+                    rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description.as_str()))?;
+                    rec.log("episode/summary", &rerun::TextDocument::from_markdown(format!("## running\n\n{description}")))?;
+                    rec.log_static("actions/new_chunk", &rerun::SeriesPoints::new().with_names(["new chunk"]).with_marker_sizes([3.0]).with_colors([[120, 120, 120]]))?;
+                    Some(Rrd { rec, files, trajectories: vec![Vec::new(); 8], replan: 0, cloud_replan: -1, last_depth: HashMap::new(), description })
                 };
                 let video = (cfg.video != KeepRecordings::Off && video_may)
                     .then(|| Video::pending(run_dir.join(VIDEOS_DIR).join(format!("{stem}.mp4"))));
@@ -362,6 +428,7 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, 
                         let flat: Vec<f32> = chunk.into_iter().flatten().collect();
                         let data = rerun::datatypes::TensorData::new(vec![h, w], rerun::datatypes::TensorBuffer::F32(flat.into()));
                         o.rec.log("policy/chunk", &rerun::Tensor::new(data).with_dim_names(["step", "action"]))?;
+                        o.rec.log("actions/new_chunk", &rerun::Scalars::new([CHUNK_MARK_Y]))?;
                     }
                     if let Some(p) = predictions {
                         log_predictions(o, &p)?;
@@ -371,7 +438,9 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, 
             RecorderMsg::Finish { id, outcome, success } => {
                 if let Some(o) = open.remove(&id) {
                     if let Some(r) = &o.rrd {
-                        r.rec.log("world/keypoints/trajectories", &rerun::LineStrips3D::new(r.trajectories.clone()))?;
+                        r.rec.log("world/keypoints/trajectories", &real_paths(r.trajectories.clone()))?;
+                        let mark = if success { "✔ SUCCESS" } else { "✘ FAILURE" };
+                        r.rec.log("episode/summary", &rerun::TextDocument::from_markdown(format!("# {mark}\n\n**{outcome}**\n\n{}", r.description)))?;
                         r.rec.log("episode/outcome", &rerun::TextDocument::new(outcome))?;
                         r.rec.log("episode/success", &rerun::Scalars::new([if success { 1.0 } else { 0.0 }]))?;
                     }
@@ -475,20 +544,65 @@ fn log_observation(o: &mut Rrd, obs: &Observation) -> Result<()> {
         log_camera(&o.rec, cam)?;
         o.last_depth.insert(cam.name.clone(), cam.depth_m.clone());
     }
+    // The scene as a cloud once per replan: every step would be ~15x the data for frames
+    // the policy did not read.
+    if o.cloud_replan != o.replan {
+        if let Some(cam) = obs.cameras.iter().find(|c| !c.depth_m.is_empty()) {
+            let (points, colors) = rgbd_points(cam, CLOUD_STRIDE);
+            o.rec.log("world/scene/points", &rerun::Points3D::new(points).with_colors(colors).with_radii([rerun::Radius::new_scene_units(0.006)]))?;
+            o.cloud_replan = o.replan;
+        }
+    }
     let points: Vec<[f32; 3]> = obs.keypoints.iter().map(|p| p.map(|v| v as f32)).collect();
     for (trail, p) in o.trajectories.iter_mut().zip(&points) {
         trail.push(*p);
     }
-    o.rec.log("world/keypoints", &rerun::Points3D::new(points).with_labels(KEYPOINT_LABELS).with_radii([0.01]))?;
+    // Eight labels in a few centimetres pile up: the joints are plain dots, the end effector
+    // alone is named (its own entity: an entity with exactly one label shows it).
+    if let Some(eef) = points.last() {
+        o.rec.log("world/keypoints/eef", &rerun::Points3D::new([*eef]).with_labels(["eef"]).with_radii([0.014]).with_colors([[230, 40, 40]]))?;
+    }
+    o.rec.log("world/keypoints", &rerun::Points3D::new(points).with_labels(KEYPOINT_LABELS).with_show_labels(false).with_radii([0.01]).with_colors([REAL_PATH_COLOR]))?;
     let recent: Vec<Vec<[f32; 3]>> = o.trajectories.iter().map(|t| t[t.len().saturating_sub(TRAIL_STEPS)..].to_vec()).collect();
-    o.rec.log("world/keypoints/trajectories", &rerun::LineStrips3D::new(recent))?;
+    o.rec.log("world/keypoints/trajectories", &real_paths(recent))?;
     Ok(())
+}
+
+fn real_paths(paths: Vec<Vec<[f32; 3]>>) -> rerun::LineStrips3D {
+    rerun::LineStrips3D::new(paths).with_colors([REAL_PATH_COLOR]).with_radii([rerun::Radius::new_scene_units(0.003)])
+}
+
+/// The camera's RGB-D frame back-projected to world points with their pixel colours, every
+/// `stride`-th pixel per axis, the background (beyond `CLOUD_MAX_DEPTH_M`) left out. rerun
+/// colours a depth image's own cloud by a colour map only, which made the scene unreadable.
+pub fn rgbd_points(cam: &CameraObs, stride: usize) -> (Vec<[f32; 3]>, Vec<[u8; 3]>) {
+    let (k, t) = (cam.intrinsics, cam.cam_to_world);
+    let (fx, fy, cx, cy) = (k[0][0] as f32, k[1][1] as f32, k[0][2] as f32, k[1][2] as f32);
+    let (mut points, mut colors) = (Vec::new(), Vec::new());
+    for v in (0..cam.height).step_by(stride) {
+        for u in (0..cam.width).step_by(stride) {
+            let i = v * cam.width + u;
+            let d = cam.depth_m[i];
+            if !(d > 0.0 && d < CLOUD_MAX_DEPTH_M) {
+                continue;
+            }
+            // OpenCV camera axes (x right, y down, z forward), as cam_to_world expects.
+            let c = [(u as f32 + 0.5 - cx) / fx * d, (v as f32 + 0.5 - cy) / fy * d, d];
+            points.push(std::array::from_fn(|r| t[r][0] as f32 * c[0] + t[r][1] as f32 * c[1] + t[r][2] as f32 * c[2] + t[r][3] as f32));
+            colors.push([cam.rgb[3 * i], cam.rgb[3 * i + 1], cam.rgb[3 * i + 2]]);
+        }
+    }
+    (points, colors)
 }
 
 fn log_predictions(o: &Rrd, p: &Predictions) -> Result<()> {
     if !p.tracks.is_empty() {
         let labels = KEYPOINT_LABELS.iter().take(p.tracks.len()).copied();
-        o.rec.log("world/predictions/tracks", &rerun::LineStrips3D::new(p.tracks.clone()).with_labels(labels))?;
+        let tracks = rerun::LineStrips3D::new(p.tracks.clone()).with_labels(labels).with_show_labels(false).with_colors([PREDICTED_COLOR]);
+        o.rec.log("world/predictions/tracks", &tracks.with_radii([rerun::Radius::new_scene_units(0.006)]))?;
+        // Where each track ends: the policy's guess of the arm 50 steps ahead.
+        let ends: Vec<[f32; 3]> = p.tracks.iter().filter_map(|t| t.last().copied()).collect();
+        o.rec.log("world/predictions/track_ends", &rerun::Points3D::new(ends).with_colors([PREDICTED_COLOR]).with_radii([0.012]))?;
     }
     for d in &p.depth {
         let (w, h) = (d.width as u32, d.height as u32);
@@ -526,7 +640,10 @@ fn log_camera(rec: &rerun::RecordingStream, cam: &CameraObs) -> Result<()> {
     let (w, h) = (cam.width as u32, cam.height as u32);
     let pinhole = rerun::Pinhole::from_focal_length_and_resolution([k[0][0] as f32, k[1][1] as f32], [w as f32, h as f32])
         .with_principal_point([k[0][2] as f32, k[1][2] as f32])
-        .with_camera_xyz(rerun::components::ViewCoordinates::RDF);
+        .with_camera_xyz(rerun::components::ViewCoordinates::RDF)
+        // A small frustum: at the default (1 m) the agentview's covered the whole table.
+        .with_image_plane_distance(0.12)
+        .with_color([200, 200, 60]);
     rec.log(format!("{base}/image"), &pinhole)?;
     rec.log(format!("{base}/image/rgb"), &rerun::EncodedImage::from_file_contents(jpeg(&cam.rgb, w, h)?))?;
     // Cameras without depth (RoboCasa's wrist camera) send none.
@@ -550,6 +667,33 @@ fn jpeg(rgb: &[u8], w: u32, h: u32) -> Result<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rgbd_points_back_project_through_the_camera_pose_with_pixel_colours() {
+        // A 4x4 camera 2 m above the origin looking straight down (OpenCV axes: z forward =
+        // world -z, y down = world -y), f = 2 px, principal point at the centre.
+        let (w, h) = (4, 4);
+        let mut depth = vec![1.5f32; w * h];
+        depth[5] = 9.0; // background: left out
+        let rgb: Vec<u8> = (0..w * h).flat_map(|i| [i as u8, 100, 200]).collect();
+        let cam = CameraObs {
+            name: "top".into(),
+            height: h,
+            width: w,
+            rgb,
+            depth_m: depth,
+            intrinsics: [[2.0, 0.0, 2.0], [0.0, 2.0, 2.0], [0.0, 0.0, 1.0]],
+            cam_to_world: [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 2.0], [0.0, 0.0, 0.0, 1.0]],
+        };
+        let (points, colors) = rgbd_points(&cam, 1);
+        assert_eq!(points.len(), 15, "the far pixel is dropped");
+        // Pixel (u=2, v=2) is index 10: its centre is 0.5 px right and below the principal
+        // point, 1.5 m along the axis: camera (0.375, 0.375, 1.5) -> world (0.375, -0.375, 0.5).
+        let at = points.iter().zip(&colors).find(|(_, c)| c[0] == 10).unwrap();
+        assert!((at.0[0] - 0.375).abs() < 1e-6 && (at.0[1] + 0.375).abs() < 1e-6 && (at.0[2] - 0.5).abs() < 1e-6, "{:?}", at.0);
+        assert_eq!(*at.1, [10, 100, 200]);
+        assert_eq!(rgbd_points(&cam, 2).0.len(), 4, "stride 2: every other pixel per axis");
+    }
 
     /// Plays episodes of one task finishing in `order` (each kept), creating the file the
     /// recorder would, and returns the init states whose files remain.
@@ -593,7 +737,16 @@ mod tests {
     }
 
     fn recorder(dir: &Path, rerun: KeepRecordings, video: KeepRecordings, connect: Option<&str>) -> Recorder {
-        let cfg = RecordingConfig { rerun, video, python: "python3".into(), connect: connect.map(str::to_string), rerun_max: Some(2), video_max: Some(2) };
+        let cfg = RecordingConfig {
+            rerun,
+            video,
+            python: "python3".into(),
+            connect: connect.map(str::to_string),
+            rerun_max: Some(2),
+            video_max: Some(2),
+            cameras: vec!["agentview".into()],
+            policy_inputs: vec!["base_0_rgb".into()],
+        };
         Recorder::spawn(cfg, dir).unwrap()
     }
 

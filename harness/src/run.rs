@@ -324,6 +324,8 @@ pub fn evaluate_plan_with(
         connect: spec.rerun_connect.clone(),
         rerun_max: spec.rerun_max,
         video_max: spec.video_max,
+        cameras: spec.protocol.cameras.clone(),
+        policy_inputs: spec.protocol.cameras.iter().filter_map(|c| spec.protocol.policy_cameras.get(c).cloned()).collect(),
     };
     let recorder = if recording.any() { Some(Recorder::spawn(recording, &run_dir.dir)?) } else { None };
     let actor = match (policy.as_mut(), spec.expert) {
