@@ -166,7 +166,7 @@ fn geopredict_checkpoint_drives_libero_and_records_its_predictions() {
     for column in [
         "/world/predictions/tracks@LineStrips3D:",
         "/world/cameras/agentview/image/predicted_depth@DepthImage:",
-        "/predictions/depth_error/agentview@Image:",
+        "/predictions/depth_error/agentview@DepthImage:",
     ] {
         assert!(printed.contains(column), "{column} in the recording");
     }

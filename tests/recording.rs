@@ -59,11 +59,10 @@ fn rerun_all_writes_an_rrd_the_viewer_reads_with_every_stream() {
         "policy input base_0_rgb",
         "policy input left_wrist_0_rgb",
         "agentview depth",
-        "agentview predicted depth",
-        "|predicted - real| depth",
     ] {
         assert_eq!(data.matches(view).count(), 1, "view {view:?} once in the blueprint");
     }
+    assert!(!data.contains("predicted depth"), "no predicted-depth views for a policy that predicts none");
     for (entity, component) in [("/episode/summary", "TextDocument"), ("/world/scene/points", "Points3D"), ("/world/keypoints/eef", "Points3D"), ("/actions/new_chunk", "SeriesPoints")] {
         let column = format!("{entity}@{component}:");
         assert!(printed.contains(&column), "{column} in the recording");
@@ -136,9 +135,13 @@ fn predictions_are_logged_beside_the_truth() {
         "/world/predictions/tracks@LineStrips3D:",
         "/world/cameras/agentview/image/predicted_depth@DepthImage:",
         "/world/cameras/robot0_eye_in_hand/image/predicted_depth@DepthImage:",
-        "/predictions/depth_error/agentview@Image:",
+        "/predictions/depth_error/agentview@DepthImage:",
     ] {
         assert!(printed.contains(column), "{column} in the recording");
+    }
+    let data = rerun(&["rrd", "print", "-vvv", rrd.to_str().unwrap()]);
+    for view in ["agentview predicted depth", "|predicted - real| depth"] {
+        assert_eq!(data.matches(view).count(), 1, "view {view:?} once in the blueprint");
     }
 }
 
@@ -180,4 +183,40 @@ fn rerun_connect_streams_to_a_running_viewer_instead_of_files() {
     assert!(!out.join("recordings").exists(), "streamed, not written");
     let printed = rerun(&["rrd", "print", "-v", received.to_str().unwrap()]);
     assert!(printed.contains("/world/cameras/agentview/image/depth@DepthImage:"), "the viewer received the episode");
+}
+
+#[test]
+fn the_screenshot_command_shows_the_layout_in_the_real_viewer() {
+    if Command::new("chromium").arg("--version").output().map(|o| !o.status.success()).unwrap_or(true) {
+        println!("skipped: no chromium (apt-get install chromium) for scripts/rerun-screenshot.sh");
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero-predicting", "--rerun", "all", "--out", out.to_str().unwrap()]);
+    eval_ok(&args);
+    let rrd = out.join("recordings/libero-spatial_task00_init00.rrd");
+    let png = tmp.path().join("shot.png");
+    let script = geopredict_envs::pyenv::project_root().join("scripts/rerun-screenshot.sh");
+    let shot = Command::new(script).args([rrd.to_str().unwrap(), png.to_str().unwrap(), "--width", "1600", "--height", "1000"]).output().unwrap();
+    assert!(shot.status.success(), "rerun-screenshot.sh: {}", String::from_utf8_lossy(&shot.stderr));
+    let image = image::open(&png).unwrap().to_rgb8();
+    assert_eq!(image.dimensions(), (1600, 1000));
+    let distinct = |x0: u32, y0: u32, x1: u32, y1: u32| {
+        let mut seen = std::collections::HashSet::new();
+        for y in y0..y1 {
+            for x in x0..x1 {
+                seen.insert(image.get_pixel(x, y).0);
+            }
+        }
+        seen.len()
+    };
+    // The 3D scene fills the top left: its RGB-D points, paths and tracks make thousands of
+    // colours where the empty view's gradient has a few hundred.
+    let scene = distinct(0, 60, 920, 620);
+    assert!(scene > 3000, "the 3D view has {scene} distinct colours: blank or not drawn");
+    // The right column holds the policy inputs and depth maps.
+    let side = distinct(960, 200, 1600, 800);
+    assert!(side > 3000, "the image views have {side} distinct colours");
 }

@@ -77,6 +77,9 @@ pub struct RecordingConfig {
     /// cloud and depth views), and the policy image keys they feed: what the layout names.
     pub cameras: Vec<String>,
     pub policy_inputs: Vec<String>,
+    /// The policy renders its predicted depth (`--predicted-depth`): the layout shows it and
+    /// its error beside the real depth.
+    pub predicted_depth: bool,
 }
 
 /// Messages the recorder may fall behind by before `send` blocks (each step carries the
@@ -105,7 +108,7 @@ const CHUNK_MARK_Y: f64 = 1.1;
 /// predicted depth are side by side, and the executed actions run under the scene with each
 /// new chunk marked. Views are never auto-added, so nothing shows twice. The time panel
 /// follows the data, so a finished file opens at its last step.
-pub fn episode_blueprint(cameras: &[String], policy_inputs: &[String]) -> rerun::blueprint::Blueprint {
+pub fn episode_blueprint(cameras: &[String], policy_inputs: &[String], predicted_depth: bool) -> rerun::blueprint::Blueprint {
     use rerun::blueprint::components::{PanelState, PlayState};
     use rerun::blueprint::{Blueprint, BlueprintPanel, ContainerLike, Horizontal, SelectionPanel, Spatial2DView, Spatial3DView, TextDocumentView, TimePanel, TimeSeriesView, Vertical};
     // The camera images and depth maps have their own views; in 3D the RGB cloud shows them.
@@ -122,14 +125,12 @@ pub fn episode_blueprint(cameras: &[String], policy_inputs: &[String]) -> rerun:
     let mut right: Vec<ContainerLike> = vec![summary.into(), Horizontal::new(inputs).into()];
     if let Some(cam) = cameras.first() {
         let image = format!("/world/cameras/{cam}/image");
-        right.push(
-            Horizontal::new([
-                Spatial2DView::new(format!("{cam} depth")).with_origin(image.as_str()).with_contents([format!("+ {image}/depth")]).into(),
-                Spatial2DView::new(format!("{cam} predicted depth")).with_origin(image.as_str()).with_contents([format!("+ {image}/predicted_depth")]).into(),
-                Spatial2DView::new("|predicted - real| depth").with_origin(format!("/predictions/depth_error/{cam}")).into(),
-            ])
-            .into(),
-        );
+        let mut depth: Vec<ContainerLike> = vec![Spatial2DView::new(format!("{cam} depth")).with_origin(image.as_str()).with_contents([format!("+ {image}/depth")]).into()];
+        if predicted_depth {
+            depth.push(Spatial2DView::new(format!("{cam} predicted depth")).with_origin(image.as_str()).with_contents([format!("+ {image}/predicted_depth")]).into());
+            depth.push(Spatial2DView::new("|predicted - real| depth").with_origin(format!("/predictions/depth_error/{cam}")).into());
+        }
+        right.push(Horizontal::new(depth).into());
     }
     let shares = if right.len() == 3 { vec![1.0, 2.0, 2.0] } else { vec![1.0, 2.0] };
     let left = Vertical::new([scene.into(), actions.into()]).with_row_shares([3.0, 1.0]);
@@ -371,7 +372,7 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, 
                 } else {
                     let builder = rerun::RecordingStreamBuilder::new("geopredict-eval")
                         .recording_name(stem.as_str())
-                        .with_blueprint(episode_blueprint(&cfg.cameras, &cfg.policy_inputs));
+                        .with_blueprint(episode_blueprint(&cfg.cameras, &cfg.policy_inputs, cfg.predicted_depth));
                     let (rec, files) = match &cfg.connect {
                         Some(url) => {
                             let rec = builder.connect_grpc_opts(url.clone()).with_context(|| format!("connecting to the viewer at {url}"))?;
@@ -386,6 +387,9 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, 
                         }
                     };
                     rec.log_static("episode/task", &rerun::TextDocument::from_markdown(description.as_str()))?;
+                    // On the timelines from their first step (the episode's first Step follows).
+                    rec.set_time_sequence("sim_step", 0);
+                    rec.set_time_sequence("replan", 0);
                     rec.log("episode/summary", &rerun::TextDocument::from_markdown(format!("## running\n\n{description}")))?;
                     rec.log_static("actions/new_chunk", &rerun::SeriesPoints::new().with_names(["new chunk"]).with_marker_sizes([3.0]).with_colors([[120, 120, 120]]))?;
                     Some(Rrd { rec, files, trajectories: vec![Vec::new(); 8], replan: 0, cloud_replan: -1, last_depth: HashMap::new(), description })
@@ -439,7 +443,7 @@ fn record_loop(cfg: &RecordingConfig, run_dir: &Path, budgets: &Mutex<Budgets>, 
                 if let Some(o) = open.remove(&id) {
                     if let Some(r) = &o.rrd {
                         r.rec.log("world/keypoints/trajectories", &real_paths(r.trajectories.clone()))?;
-                        let mark = if success { "✔ SUCCESS" } else { "✘ FAILURE" };
+                        let mark = if success { "SUCCESS" } else { "FAILURE" };
                         r.rec.log("episode/summary", &rerun::TextDocument::from_markdown(format!("# {mark}\n\n**{outcome}**\n\n{}", r.description)))?;
                         r.rec.log("episode/outcome", &rerun::TextDocument::new(outcome))?;
                         r.rec.log("episode/success", &rerun::Scalars::new([if success { 1.0 } else { 0.0 }]))?;
@@ -607,10 +611,9 @@ fn log_predictions(o: &Rrd, p: &Predictions) -> Result<()> {
     for d in &p.depth {
         let (w, h) = (d.width as u32, d.height as u32);
         o.rec.log(format!("world/cameras/{}/image/predicted_depth", d.camera), &depth_image(&d.depth_m, w, h))?;
+        // As a depth map (metres, colour-mapped): a grey f32 image of errors under 1 m drew black.
         if let Some(err) = depth_error(d, o.last_depth.get(&d.camera)) {
-            let bytes: Vec<u8> = err.iter().flat_map(|e| e.to_le_bytes()).collect();
-            let image = rerun::Image::from_color_model_and_bytes(bytes, [w, h], rerun::ColorModel::L, rerun::ChannelDatatype::F32);
-            o.rec.log(format!("predictions/depth_error/{}", d.camera), &image)?;
+            o.rec.log(format!("predictions/depth_error/{}", d.camera), &depth_image(&err, w, h))?;
         }
     }
     Ok(())
@@ -746,6 +749,7 @@ mod tests {
             video_max: Some(2),
             cameras: vec!["agentview".into()],
             policy_inputs: vec!["base_0_rgb".into()],
+            predicted_depth: false,
         };
         Recorder::spawn(cfg, dir).unwrap()
     }

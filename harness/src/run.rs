@@ -326,6 +326,8 @@ pub fn evaluate_plan_with(
         video_max: spec.video_max,
         cameras: spec.protocol.cameras.clone(),
         policy_inputs: spec.protocol.cameras.iter().filter_map(|c| spec.protocol.policy_cameras.get(c).cloned()).collect(),
+        // zero-predicting always sends its stand-in depth.
+        predicted_depth: spec.predicted_depth || spec.policy == "zero-predicting",
     };
     let recorder = if recording.any() { Some(Recorder::spawn(recording, &run_dir.dir)?) } else { None };
     let actor = match (policy.as_mut(), spec.expert) {
