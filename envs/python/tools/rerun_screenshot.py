@@ -3,12 +3,13 @@
 SwiftShader (rerun's WebGPU path panics in software), driven over the DevTools protocol.
 
     .venv/viewer/bin/python envs/python/tools/rerun_screenshot.py RRD OUT.png \
-        [--width 1600] [--height 1000] [--wait 240] [--chromium chromium]
+        [--width 1600] [--height 1000] [--wait 600] [--settle 30] [--chromium chromium]
 
 scripts/rerun-screenshot.sh is the documented front end. The viewer opens the recording with
 the layout it carries (its blueprint) and, when the time panel follows the data, at the last
 step. The viewer loads the data a little per frame and SwiftShader draws slowly, so the page is
-captured every 5 s until two captures are the same picture; `--wait` bounds that (seconds). Prints one JSON line: the file, its size
+captured every 5 s until the picture has not changed for `--settle` seconds (30: a loaded
+software-rendered frame can take several seconds); `--wait` bounds the whole (seconds). Prints one JSON line: the file, its size
 and how many distinct colours it has.
 """
 
@@ -77,7 +78,8 @@ def main():
     ap.add_argument("out")
     ap.add_argument("--width", type=int, default=1600)
     ap.add_argument("--height", type=int, default=1000)
-    ap.add_argument("--wait", type=float, default=240.0)
+    ap.add_argument("--wait", type=float, default=600.0)
+    ap.add_argument("--settle", type=float, default=30.0)
     ap.add_argument("--chromium", default="chromium")
     args = ap.parse_args()
     if not os.path.isfile(args.rrd):
@@ -116,11 +118,13 @@ def main():
         # The viewer ingests the file a little per frame, and SwiftShader frames are slow:
         # capture every few seconds until two captures agree (the time cursor, following the
         # data, has reached the last step and nothing moves), or until --wait runs out.
-        start, previous, png = time.monotonic(), None, None
+        start, previous, png, same_since = time.monotonic(), None, None, None
         time.sleep(min(15.0, args.wait))
         while True:
             png = base64.b64decode(tools.call("Page.captureScreenshot", format="png")["data"])
-            if png == previous or time.monotonic() - start > args.wait:
+            now = time.monotonic()
+            same_since = (same_since or now) if png == previous else None
+            if (same_since is not None and now - same_since >= args.settle) or now - start > args.wait:
                 break
             previous = png
             time.sleep(5.0)
