@@ -183,6 +183,8 @@ fn rerun_connect_streams_to_a_running_viewer_instead_of_files() {
     assert!(!out.join("recordings").exists(), "streamed, not written");
     let printed = rerun(&["rrd", "print", "-v", received.to_str().unwrap()]);
     assert!(printed.contains("/world/cameras/agentview/image/depth@DepthImage:"), "the viewer received the episode");
+    let data = rerun(&["rrd", "print", "-vvv", received.to_str().unwrap()]);
+    assert!(data.contains("ViewBlueprint:display_name") && data.contains("executed actions (dots: a new chunk starts)"), "the live viewer got the layout too");
 }
 
 #[test]
