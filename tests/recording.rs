@@ -16,6 +16,18 @@ fn rerun(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// One recorded episode of `zero-predicting` (stand-in track and depth predictions): its
+/// temporary folder and the .rrd in it.
+fn recorded_with_predictions() -> (tempfile::TempDir, std::path::PathBuf) {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("run");
+    let mut args = ARGS.to_vec();
+    args.extend(["--policy", "zero-predicting", "--rerun", "all", "--out", out.to_str().unwrap()]);
+    eval_ok(&args);
+    let rrd = out.join("recordings/libero-spatial_task00_init00.rrd");
+    (tmp, rrd)
+}
+
 #[test]
 fn rerun_all_writes_an_rrd_the_viewer_reads_with_every_stream() {
     let tmp = tempfile::tempdir().unwrap();
@@ -123,12 +135,7 @@ fn video_all_writes_an_mp4_with_one_frame_per_step() {
 
 #[test]
 fn predictions_are_logged_beside_the_truth() {
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("run");
-    let mut args = ARGS.to_vec();
-    args.extend(["--policy", "zero-predicting", "--rerun", "all", "--out", out.to_str().unwrap()]);
-    eval_ok(&args);
-    let rrd = out.join("recordings/libero-spatial_task00_init00.rrd");
+    let (_tmp, rrd) = recorded_with_predictions();
     rerun(&["rrd", "verify", rrd.to_str().unwrap()]);
     let printed = rerun(&["rrd", "print", "-v", rrd.to_str().unwrap()]);
     for column in [
@@ -193,12 +200,7 @@ fn the_screenshot_command_shows_the_layout_in_the_real_viewer() {
         println!("skipped: no chromium (apt-get install chromium) for scripts/rerun-screenshot.sh");
         return;
     }
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("run");
-    let mut args = ARGS.to_vec();
-    args.extend(["--policy", "zero-predicting", "--rerun", "all", "--out", out.to_str().unwrap()]);
-    eval_ok(&args);
-    let rrd = out.join("recordings/libero-spatial_task00_init00.rrd");
+    let (tmp, rrd) = recorded_with_predictions();
     let png = tmp.path().join("shot.png");
     let script = geopredict_envs::pyenv::project_root().join("scripts/rerun-screenshot.sh");
     let shot = Command::new(script).args([rrd.to_str().unwrap(), png.to_str().unwrap(), "--width", "1600", "--height", "1000"]).output().unwrap();
