@@ -9,10 +9,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
 
 use crate::records::{self, read_records, read_run_info, EpisodeRecord, FailureKind, RunDir, RunInfo};
-use crate::shard::EpisodeKey;
+use crate::records::{EpisodeKey, MergedSource};
 use crate::summary::Summary;
 
 #[derive(Debug, clap::Args)]
@@ -26,20 +25,6 @@ pub struct MergeArgs {
     /// cover only what ran; run.json lists what is missing).
     #[arg(long)]
     pub allow_partial: bool,
-}
-
-/// One input folder of a merge, as the merged run.json lists it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct MergedSource {
-    pub dir: String,
-    /// `i/n` when the folder is a shard.
-    pub shard: Option<String>,
-    pub git_revision: String,
-    pub created: String,
-    pub episodes: usize,
-    /// Planned episodes of this folder without a record (a partial merge only).
-    #[serde(default)]
-    pub missing: usize,
 }
 
 struct Input {
@@ -270,7 +255,7 @@ pub fn run(args: &MergeArgs) -> Result<Merged> {
 mod tests {
     use super::*;
     use crate::records::tests::{info, record};
-    use crate::shard::ShardInfo;
+    use crate::records::ShardInfo;
 
     fn folder(root: &Path, name: &str, info: &RunInfo, recs: &[EpisodeRecord]) -> PathBuf {
         let dir = root.join(name);

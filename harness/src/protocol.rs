@@ -10,6 +10,9 @@ use geopredict_envs::messages::FixturePose;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+/// RoboCasa's task registry and Human-50 protocol (the robocasa protocol hashes the whole file).
+pub(crate) const REGISTRY_TOML: &str = include_str!("../../tasks/robocasa.toml");
+
 /// Built-in protocols, compiled in so the binary does not depend on the working directory.
 const BUILTIN_PROTOCOLS: [(&str, &str); 4] = [
     ("openpi", include_str!("../../tasks/protocols/openpi.toml")),
@@ -206,7 +209,7 @@ impl Protocol {
             h.update(text.as_bytes());
         }
         if self.task_registry.as_deref() == Some("robocasa") {
-            h.update(crate::robocasa::REGISTRY_TOML.as_bytes());
+            h.update(REGISTRY_TOML.as_bytes());
         }
         h.finalize().iter().take(6).map(|b| format!("{b:02x}")).collect()
     }

@@ -12,6 +12,49 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+// What run.json records about how a folder was made. The features that make these (shard,
+// merge, robocasa) import them from here: a run folder's identity is a foundation type.
+
+/// `(benchmark, task index, init state index)`: what identifies an episode across runs.
+pub type EpisodeKey = (String, usize, usize);
+
+/// What a shard's run.json records: enough for `merge` to tell a complete set of shards of
+/// one plan from a partial or mixed one.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    pub index: usize,
+    pub count: usize,
+    /// Episodes in the whole plan, over all shards.
+    pub plan_episodes: usize,
+    /// sha256 (12 hex) of the whole plan's episode keys in order.
+    pub plan_sha: String,
+    /// This shard's episodes, in plan order.
+    pub keys: Vec<EpisodeKey>,
+}
+
+/// One input folder of a merge, as the merged run.json lists it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MergedSource {
+    pub dir: String,
+    /// `i/n` when the folder is a shard.
+    pub shard: Option<String>,
+    pub git_revision: String,
+    pub created: String,
+    pub episodes: usize,
+    /// Planned episodes of this folder without a record (a partial merge only).
+    #[serde(default)]
+    pub missing: usize,
+}
+
+/// What results say about the RoboCasa that ran (`run.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RoboCasaStamp {
+    pub version: String,
+    /// `1.0`: RoboCasa365's tasks stood for the paper's v0.2 tasks (`tasks/robocasa.toml`).
+    pub task_names: String,
+    pub package_dir: PathBuf,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum FailureKind {
@@ -154,16 +197,16 @@ pub struct RunInfo {
     pub command: Vec<String>,
     /// `--shard i/n`: which part of which plan this folder holds.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub shard: Option<crate::shard::ShardInfo>,
+    pub shard: Option<ShardInfo>,
     /// A `merge` output: the folders it was made from.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub merged_from: Vec<crate::merge::MergedSource>,
+    pub merged_from: Vec<MergedSource>,
     /// A partial merge: the plan's shards it did not have, as `i/n`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub missing_shards: Vec<String>,
     /// `--suite robocasa`: the RoboCasa that ran and whose task names.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub robocasa: Option<crate::robocasa::RoboCasaStamp>,
+    pub robocasa: Option<RoboCasaStamp>,
     /// `--instruction-shift k`: task t was prompted with task (t + k) mod n's instruction.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub instruction_shift: Option<usize>,
@@ -390,7 +433,7 @@ fn check_same_inputs(dir: &Path, old: &RunInfo, new: &RunInfo) -> Result<()> {
     let prompts = |s: Option<usize>| Some(s.map_or("each task's own".to_string(), |k| format!("--instruction-shift {k}")));
     differs("instructions", &prompts(old.instruction_shift), &prompts(new.instruction_shift))?;
     if old.shard != new.shard {
-        let show = |s: &Option<crate::shard::ShardInfo>| match s {
+        let show = |s: &Option<ShardInfo>| match s {
             Some(s) => format!("shard {}/{} of plan {}", s.index, s.count, s.plan_sha),
             None => "a whole plan (no --shard)".into(),
         };

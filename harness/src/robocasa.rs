@@ -15,12 +15,12 @@ use geopredict_envs::messages::{EnvSpec, KitchenScene, KitchenSpec};
 use geopredict_envs::pyenv::{PythonEnv, Stack};
 use serde::{Deserialize, Serialize};
 
+use crate::records::RoboCasaStamp;
 use crate::orchestrator::{EpisodePlan, KitchenTrial};
 use crate::protocol::{ImageTransform, Protocol, SeedRule, StateLayout, SuccessRule};
 
 pub use geopredict_envs::messages::CameraMount;
 
-pub(crate) const REGISTRY_TOML: &str = include_str!("../../tasks/robocasa.toml");
 /// The paper's Table 1 (Human-50): abbreviation, task, then one column per method, and an
 /// `AVERAGE` row over the 24 tasks.
 const PAPER_TABLE1_CSV: &str = include_str!("../../tasks/paper/robocasa_human50_table1.csv");
@@ -109,7 +109,7 @@ impl RoboCasaTask {
 
 impl Registry {
     pub fn load() -> Registry {
-        toml::from_str(REGISTRY_TOML).expect("tasks/robocasa.toml is valid")
+        toml::from_str(crate::protocol::REGISTRY_TOML).expect("tasks/robocasa.toml is valid")
     }
 
     /// The tasks `--tasks` names (`all`, or comma-separated indices, index ranges `a-b`, v0.2
@@ -346,14 +346,6 @@ pub struct RoboCasaRun {
     pub tasks: Vec<usize>,
 }
 
-/// What results say about the RoboCasa that ran (`run.json`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RoboCasaStamp {
-    pub version: String,
-    /// `1.0`: RoboCasa365's tasks stood for the paper's v0.2 tasks (`tasks/robocasa.toml`).
-    pub task_names: String,
-    pub package_dir: PathBuf,
-}
 
 impl RoboCasaRun {
     pub fn stamp(&self) -> RoboCasaStamp {

@@ -4,12 +4,9 @@
 //! together and each shard pays an env build once per task. `merge` puts the shards back.
 
 use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
 
 use crate::orchestrator::EpisodePlan;
-
-/// `(benchmark, task index, init state index)`: what identifies an episode across runs.
-pub type EpisodeKey = (String, usize, usize);
+pub use crate::records::{EpisodeKey, ShardInfo};
 
 /// Which shard of how many (`index` counts from 1, as `--shard 1/2` reads).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -37,20 +34,6 @@ impl std::fmt::Display for Shard {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}/{}", self.index, self.count)
     }
-}
-
-/// What a shard's run.json records: enough for `merge` to tell a complete set of shards of
-/// one plan from a partial or mixed one.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ShardInfo {
-    pub index: usize,
-    pub count: usize,
-    /// Episodes in the whole plan, over all shards.
-    pub plan_episodes: usize,
-    /// sha256 (12 hex) of the whole plan's episode keys in order.
-    pub plan_sha: String,
-    /// This shard's episodes, in plan order.
-    pub keys: Vec<EpisodeKey>,
 }
 
 pub fn key(e: &EpisodePlan) -> EpisodeKey {
