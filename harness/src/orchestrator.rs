@@ -355,7 +355,7 @@ pub struct Orchestrator<'a> {
     pub protocol: &'a Protocol,
     pub protocol_hash: String,
     pub actor: Actor<'a>,
-    /// The policy as records name it (see [`crate::run::policy_id`]).
+    /// The policy as records name it (`run::policy_id` makes it).
     pub policy_id: String,
     pub python: &'a PythonEnv,
     pub workers: usize,
