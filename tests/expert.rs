@@ -178,7 +178,8 @@ fn recorded_dataset_reads_back_replays_and_back_projects_onto_the_table() {
 
 #[test]
 fn dagger_records_the_policys_steps_with_the_experts_labels_and_keeps_failures() {
-    use geopredict_harness::orchestrator::{expert_turn, plan_episodes};
+    use geopredict_harness::protocol::plan::plan_episodes;
+    use geopredict_harness::run::orchestrator::expert_turn;
     use geopredict_harness::protocol::{resolve_suites, Protocol};
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("dagger");

@@ -5,7 +5,7 @@
 mod common;
 
 use geopredict_envs::messages::{Observation, Rendering};
-use geopredict_harness::orchestrator::{plan_episodes, reset_request};
+use geopredict_harness::protocol::plan::{plan_episodes, reset_request};
 use geopredict_harness::protocol::{resolve_suites, Protocol};
 
 const EPISODES: usize = 3;

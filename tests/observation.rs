@@ -4,7 +4,7 @@
 mod common;
 
 use geopredict_envs::messages::{CameraObs, Observation, Rendering};
-use geopredict_harness::orchestrator::{plan_episodes, reset_request};
+use geopredict_harness::protocol::plan::{plan_episodes, reset_request};
 use geopredict_harness::protocol::{resolve_suites, Protocol};
 
 /// Observation after openpi's reset and wait steps on libero_spatial task 0, init state 0.

@@ -90,7 +90,7 @@ fn openpis_client_gets_chunks_from_our_server_and_bad_frames_get_openpis_error_p
     // pi0 (the golden test weights, a tiny tokenizer) reads exactly openpi's LIBERO request.
     let tmp = tempfile::tempdir().unwrap();
     let tok = tmp.path().join("tokenizer.model");
-    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    std::fs::write(&tok, geopredict_policy::io::tokenizer::fixture::tiny_model_bytes()).unwrap();
     let golden = project_root().join("../shared/golden/pi0_tiny");
     let server = Server::ours(&["--policy", "pi0", "--checkpoint", golden.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap(), "--no-normalize"]);
     let report = probe(&server, &[]);

@@ -3,7 +3,7 @@
 
 mod common;
 
-use geopredict_harness::transform::{quat2axisangle, resize_with_pad};
+use geopredict_harness::protocol::transform::{quat2axisangle, resize_with_pad};
 
 /// A deterministic image with smooth regions and hard edges (xorshift noise over gradients).
 fn test_image(h: usize, w: usize, seed: u64) -> Vec<u8> {

@@ -50,7 +50,7 @@ fn pi0_drives_a_closed_loop_libero_episode() {
 
     // The golden dims have a 1024-entry vocabulary: a small SentencePiece model fits it.
     let tok = tmp.path().join("tokenizer.model");
-    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    std::fs::write(&tok, geopredict_policy::io::tokenizer::fixture::tiny_model_bytes()).unwrap();
     let pi0_dir = tmp.path().join("pi0");
     let mut args = common_args.to_vec();
     args.extend(["--policy", "pi0", "--checkpoint", golden, "--tokenizer", tok.to_str().unwrap()]);
@@ -137,7 +137,7 @@ fn geopredict_checkpoint_drives_libero_and_records_its_predictions() {
     assert_eq!(std::fs::metadata(geo_dir.join("model.safetensors")).unwrap().modified().unwrap(), before);
 
     let tok = tmp.path().join("tokenizer.model");
-    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    std::fs::write(&tok, geopredict_policy::io::tokenizer::fixture::tiny_model_bytes()).unwrap();
     let tok = tok.to_str().unwrap();
     let common_args = ["--suite", "libero-object", "--tasks", "0", "--trials", "1", "--workers", "1", "--max-steps", "10", "--tokenizer", tok, "--no-normalize"];
 
@@ -179,7 +179,7 @@ fn pi0_with_sampling_noise_gives_the_same_records_on_one_or_two_workers() {
     let tmp = tempfile::tempdir().unwrap();
     let golden = golden_dir();
     let tok = tmp.path().join("tokenizer.model");
-    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    std::fs::write(&tok, geopredict_policy::io::tokenizer::fixture::tiny_model_bytes()).unwrap();
     let run = |workers: &str| {
         let out = tmp.path().join(format!("w{workers}"));
         let args = ["--suite", "libero-object", "--tasks", "0", "--trials", "2", "--workers", workers, "--max-steps", "10"];

@@ -29,7 +29,7 @@ fn table(dir: &Path) -> Value {
 fn one_run_two_merged_shards_and_two_ray_shards_give_one_table() {
     let tmp = tempfile::tempdir().unwrap();
     let tok = tmp.path().join("tokenizer.model");
-    std::fs::write(&tok, geopredict_policy::tokenizer::fixture::tiny_model_bytes()).unwrap();
+    std::fs::write(&tok, geopredict_policy::io::tokenizer::fixture::tiny_model_bytes()).unwrap();
     let golden = golden_dir();
     // pi0 with sampling noise (the golden weights), 2 tasks x 2 init states, short episodes.
     let args: Vec<String> = [

@@ -134,7 +134,7 @@ fn observation(i: u64) -> PolicyObservation {
 /// The same checkpoint in this process: what every good request must be answered with.
 fn in_process(observations: &[PolicyObservation]) -> Vec<Vec<Vec<f32>>> {
     let ckpt = project_root().join(CHECKPOINT);
-    let mut policy = geopredict_harness::run::load_policy("geopredict", Some(&ckpt), None, false, false, 0.0).unwrap();
+    let mut policy = geopredict_harness::policies::load_policy("geopredict", Some(&ckpt), None, false, false, 0.0).unwrap();
     policy.infer(observations).unwrap().into_iter().map(|o| o.actions).collect()
 }
 

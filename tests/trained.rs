@@ -26,7 +26,7 @@ fn the_shipped_checkpoint_succeeds_on_held_out_init_states() {
     full.extend(["--rerun", "off", "--out", out.to_str().unwrap()]);
     eval_ok(&full);
     let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
-    let default = geopredict_harness::spec::DefaultPolicy::load().unwrap();
+    let default = geopredict_harness::run::spec::DefaultPolicy::load().unwrap();
     assert!(run["checkpoint_dir"].as_str().unwrap().ends_with(&default.checkpoint), "{run}");
     let recs = records(&out);
     let tasks: std::collections::BTreeSet<u64> = recs.iter().map(|r| r["task_index"].as_u64().unwrap()).collect();
@@ -67,8 +67,8 @@ fn the_instruction_reaches_the_shipped_default() {
     // Same images, state and keypoints; only the prompt differs (two LIBERO-object tasks, one
     // scene): the deterministic sampler's chunk must move with it, and not with a repeat.
     use geopredict_policy::{PolicyImage, PolicyObservation};
-    let default = geopredict_harness::spec::DefaultPolicy::load().unwrap();
-    let mut policy = geopredict_harness::run::load_policy(&default.policy, Some(&default.checkpoint()), None, false, false, 0.0).unwrap();
+    let default = geopredict_harness::run::spec::DefaultPolicy::load().unwrap();
+    let mut policy = geopredict_harness::policies::load_policy(&default.policy, Some(&default.checkpoint()), None, false, false, 0.0).unwrap();
     let image = |key: &str, seed: u32| PolicyImage {
         key: key.into(),
         height: 224,

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use geopredict_harness::openpi_ws::client::{ClientSettings, RemotePolicy};
 use geopredict_harness::openpi_ws::server::{serve, ServeSettings};
-use geopredict_harness::run::load_policy;
+use geopredict_harness::policies::load_policy;
 use geopredict_policy::{Policy, PolicyImage, PolicyObservation};
 
 fn observation(seed: u64) -> PolicyObservation {

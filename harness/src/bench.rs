@@ -25,7 +25,7 @@ use geopredict_envs::pyenv::{self, PythonEnv, Stack};
 use serde::{Deserialize, Serialize};
 
 use clap::{Args, Parser};
-use crate::records::EpisodeRecord;
+use crate::results::records::EpisodeRecord;
 
 /// `geopredict-eval bench`: what it measures and where it writes.
 #[derive(Debug, Args)]
@@ -58,7 +58,7 @@ pub struct BenchArgs {
 #[derive(Debug, clap::Parser)]
 struct RunFlags {
     #[command(flatten)]
-    run: crate::spec::RunArgs,
+    run: crate::run::spec::RunArgs,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -106,7 +106,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let out = args.out.clone().unwrap_or_else(|| {
         pyenv::project_root().join("results").join(format!(
             "bench_{}",
-            crate::stamp::utc_iso(crate::stamp::unix_now()).replace(':', "")
+            crate::results::stamp::utc_iso(crate::results::stamp::unix_now()).replace(':', "")
         ))
     });
     std::fs::create_dir_all(&out)?;
@@ -137,7 +137,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "checkpoint": checkpoint,
         "measurements": rows,
     });
-    crate::records::write_atomic(&out.join("bench.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    crate::results::records::write_atomic(&out.join("bench.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
     println!("{} ({} episodes of {} steps after {} wait steps; recordings: --rerun failures --rerun-max {rerun_max})\n", machine(), args.episodes, args.steps, protocol.wait_steps);
     println!("| runner | processes | round | env steps | seconds | env-steps/s | ms/step | frames/episode | recordings | policy s |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in &rows {
@@ -270,8 +270,8 @@ fn harness(
     let run_args = RunFlags::try_parse_from(&flags).context("bench flags")?.run;
     let spec = run_args.lower()?;
     let eval = crate::run::evaluate(&spec, Arc::new(AtomicBool::new(false)), false)?;
-    let end = crate::stamp::unix_now_f64();
-    let records = crate::records::read_records(out)?;
+    let end = crate::results::stamp::unix_now_f64();
+    let records = crate::results::records::read_records(out)?;
     if eval.new_episodes != args.episodes {
         bail!("bench run finished {} of {} episodes", eval.new_episodes, args.episodes);
     }

@@ -1,5 +1,5 @@
 //! The command tree (clap; the doc comments are the help). The flags of a run and their
-//! lowering to a validated `RunSpec` live in [`crate::spec`]; each subcommand's own flags live
+//! lowering to a validated `RunSpec` live in [`crate::run::spec`]; each subcommand's own flags live
 //! with the code that runs it. Nothing in the library imports this module.
 
 use std::path::PathBuf;
@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use geopredict_envs::pyenv::Stack;
 
 use crate::bench::BenchArgs;
-use crate::spec::{RecordArgs, RunArgs};
+use crate::run::spec::{RecordArgs, RunArgs};
 
 #[derive(Debug, Parser)]
 #[command(name = "geopredict-eval", version, about = "Simulation-in-the-loop evaluation of GeoPredict / pi0 policies on LIBERO")]
@@ -28,15 +28,15 @@ pub enum Command {
     /// Merge run folders (the `--shard` parts of one plan, from any machines) into one run
     /// folder whose tables equal a single-machine run's. Refuses mixed protocols, policies,
     /// checkpoints, stacks or plans, and missing shards or episodes unless --allow-partial.
-    Merge(crate::merge::MergeArgs),
+    Merge(crate::nightly::merge::MergeArgs),
     /// Success tables of a run with Wilson intervals, the paper's numbers beside them, and
     /// against a baseline run a paired exact McNemar test per task and suite; appends to a
     /// history CSV and plots it.
-    Report(crate::report::ReportArgs),
+    Report(crate::nightly::report::ReportArgs),
     /// Check that this machine's stack reproduces the pinned one: hash the settled first
     /// observation of every init state and compare with the golden file committed for the
     /// stack, naming any task and init state that drifted. Run it before a nightly evaluation.
-    Preflight(crate::preflight::PreflightArgs),
+    Preflight(crate::nightly::preflight::PreflightArgs),
     /// Record a demonstration dataset: run a policy (by default the scripted expert) through
     /// the protocol and keep every successful episode's frames, depth, keypoints and actions
     /// (format: docs/dataset.md). Rerunning the same command resumes.
@@ -44,7 +44,7 @@ pub enum Command {
     /// Import LIBERO's own HDF5 demonstrations (`*_demo.hdf5`) into the dataset format:
     /// each demo's recorded states are replayed in the env to render both cameras with depth
     /// and read the keypoints; the recorded actions are kept.
-    ImportLibero(crate::import::ImportArgs),
+    ImportLibero(crate::dataset::import::ImportArgs),
     /// Train a pi0 / GeoPredict policy on recorded datasets (config: tasks/train/*.toml).
     /// The output folder is a checkpoint `--policy pi0|geopredict --checkpoint` loads;
     /// rerunning the same command resumes from its last save.
@@ -52,7 +52,7 @@ pub enum Command {
     /// A checkpoint's open-loop error on recorded episodes: at each policy call the recorded
     /// frame goes through the evaluation's transform and the policy, and the executed part of
     /// the chunk is compared with the expert's labels (per episode and action dimension).
-    Replay(crate::replay::ReplayArgs),
+    Replay(crate::train::replay::ReplayArgs),
     /// Install the pinned Python environment now (otherwise it happens on first use).
     Setup {
         #[arg(long, default_value = "reference")]
@@ -99,7 +99,7 @@ pub enum PolicyCommand {
         dtype: GoldenDtype,
     },
     /// Render depth and alpha of 3D Gaussians (and gradients, given grad_depth) from a
-    /// safetensors file; see policy/src/rasterizer.rs for the tensors.
+    /// safetensors file; see policy/src/geopredict/rasterizer.rs for the tensors.
     RenderDepth { input: PathBuf, output: PathBuf },
     /// Make a GeoPredict checkpoint from a pi0 one: the pi0 weights plus the new tensors
     /// initialised from --seed, config.json with the paper's `geopredict` settings.

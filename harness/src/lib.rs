@@ -1,32 +1,27 @@
-//! geopredict-eval's orchestrator: CLI lowering ([`cli`]), protocols as data ([`protocol`]),
-//! the observation → policy-input transform ([`transform`]), env worker processes
-//! ([`workers`]), the episode loop ([`orchestrator`]), records and run folders
-//! ([`records`]), success tables ([`summary`]), Rerun recordings ([`recording`]), the speed
-//! benchmark ([`bench`]), the scripted expert's coverage ([`expert`]) and demonstration
-//! datasets ([`dataset`], recorded by `record`, imported from LIBERO's HDF5 by [`import`]).
-//! Training on those datasets is [`train`]. RoboCasa's task registry and install check are
-//! [`robocasa`]. [`run::evaluate`] joins the rest for one evaluation.
+//! geopredict-eval's library: the rooms below, each with one job. Imports point down the list's
+//! layers: features (`bench`, `nightly`, `train`, `openpi_ws`'s server) → `run` → the parts
+//! it joins (`dataset`, `recording`, `robocasa`, `policies`, `workers`, `openpi_ws`'s client)
+//! → foundations (`protocol`, `results`). Nothing imports [`cli`], which only parses flags
+//! into the rooms' own types and dispatches. `tests/rooms.rs` checks these rules.
+//!
+//! [`run::evaluate`] joins the rest for one evaluation.
 
-pub mod bench;
-pub mod cli;
-pub mod dataset;
-pub mod expert;
-pub mod import;
-pub mod merge;
-pub mod openpi_ws;
-pub mod orchestrator;
-pub mod preflight;
+// Foundations: what a run is, and what it leaves behind.
 pub mod protocol;
+pub mod results;
+
+// The parts a run is made of.
+pub mod dataset;
+pub mod openpi_ws;
+pub mod policies;
 pub mod recording;
-pub mod records;
-pub mod replay;
-pub mod report;
 pub mod robocasa;
-pub mod run;
-pub mod shard;
-pub mod spec;
-pub mod stamp;
-pub mod summary;
-pub mod train;
-pub mod transform;
 pub mod workers;
+
+// Evaluations, and the features built on them.
+pub mod bench;
+pub mod nightly;
+pub mod run;
+pub mod train;
+
+pub mod cli;

@@ -29,7 +29,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             evaluate(&spec)
         }
         Some(Command::ImportLibero(args)) => {
-            let d = geopredict_harness::import::run(&args)?;
+            let d = geopredict_harness::dataset::import::run(&args)?;
             println!("dataset: {} episodes, {} steps, {:.1} MB in {}", d.episodes.len(), d.total_steps, d.total_bytes as f64 / 1e6, args.out.display());
             Ok(ExitCode::SUCCESS)
         }
@@ -40,7 +40,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Replay(args)) => {
-            let eps = geopredict_harness::replay::run(&args)?;
+            let eps = geopredict_harness::train::replay::run(&args)?;
             let n = eps.len() as f64;
             let mae: Vec<String> = (0..7).map(|d| format!("{:.3}", eps.iter().map(|e| e.mae[d]).sum::<f64>() / n)).collect();
             println!("replay: {} episodes, mean |error| of the executed actions per dim [{}], gripper sign {:.1} %", eps.len(), mae.join(", "), 100.0 * eps.iter().map(|e| e.gripper_agree).sum::<f64>() / n);
@@ -51,12 +51,12 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             evaluate(&spec)
         }
         Some(Command::Summarize { dir }) => {
-            let s = run::write_summary(&dir)?;
+            let s = geopredict_harness::results::summary::write_summary(&dir)?;
             print!("{}", s.markdown());
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Merge(args)) => {
-            let m = geopredict_harness::merge::run(&args)?;
+            let m = geopredict_harness::nightly::merge::run(&args)?;
             print!("{}", m.summary.markdown());
             println!("\nmerged {} episodes from {} folders into {}", m.episodes, args.dirs.len(), args.out.display());
             if !m.missing.is_empty() || !m.missing_shards.is_empty() {
@@ -69,7 +69,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Preflight(args)) => {
-            let o = geopredict_harness::preflight::run(&args)?;
+            let o = geopredict_harness::nightly::preflight::run(&args)?;
             if args.write_golden {
                 println!("preflight: wrote the fingerprints of {} init states into {}", o.checked, o.golden_dir.display());
             } else {
@@ -77,7 +77,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Some(Command::Report(args)) => geopredict_harness::report::run(&args),
+        Some(Command::Report(args)) => geopredict_harness::nightly::report::run(&args),
         Some(Command::Setup { stack, viewer, ray }) => {
             let env = geopredict_envs::pyenv::ensure(stack)?;
             println!("{} stack ready in {}", stack, env.venv.display());
@@ -108,7 +108,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             Ok(if report.all_within() { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Some(Command::Policy(PolicyCommand::RenderDepth { input, output })) => {
-            geopredict_policy::rasterizer::render_file(&input, &output)?;
+            geopredict_policy::geopredict::rasterizer::render_file(&input, &output)?;
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Policy(PolicyCommand::InitGeopredict { pi0_dir, out_dir, seed })) => {
@@ -118,14 +118,14 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Some(Command::Policy(PolicyCommand::Inspect { dir })) => {
-            let (lines, complete) = geopredict_policy::layout::inspect(&dir)?;
+            let (lines, complete) = geopredict_policy::io::layout::inspect(&dir)?;
             for l in lines {
                 println!("{l}");
             }
             Ok(if complete { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Some(Command::Policy(PolicyCommand::Tokenize { tokenizer, prompt, max_len, text })) => {
-            let tok = geopredict_policy::tokenizer::Tokenizer::from_file(&tokenizer)?;
+            let tok = geopredict_policy::io::tokenizer::Tokenizer::from_file(&tokenizer)?;
             for t in &text {
                 let line = if prompt {
                     let (ids, mask) = tok.tokenize_prompt(t, max_len);
@@ -144,7 +144,7 @@ fn dispatch(cli: Cli) -> Result<ExitCode> {
     }
 }
 
-fn evaluate(spec: &geopredict_harness::spec::RunSpec) -> Result<ExitCode> {
+fn evaluate(spec: &geopredict_harness::run::spec::RunSpec) -> Result<ExitCode> {
     let interrupted = Arc::new(AtomicBool::new(false));
     let flag = interrupted.clone();
     ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))?;

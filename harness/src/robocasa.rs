@@ -15,8 +15,8 @@ use geopredict_envs::messages::{EnvSpec, KitchenScene, KitchenSpec};
 use geopredict_envs::pyenv::{PythonEnv, Stack};
 use serde::{Deserialize, Serialize};
 
-use crate::records::RoboCasaStamp;
-use crate::orchestrator::{EpisodePlan, KitchenTrial};
+use crate::results::records::RoboCasaStamp;
+use crate::protocol::plan::{EpisodePlan, KitchenTrial};
 use crate::protocol::{ImageTransform, Protocol, SeedRule, StateLayout, SuccessRule};
 
 pub use geopredict_envs::messages::CameraMount;

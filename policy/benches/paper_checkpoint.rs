@@ -9,8 +9,8 @@
 //! kept for reruns, delete DIR to remake it).
 
 use geopredict_policy::config::Config;
-use geopredict_policy::layout;
-use geopredict_policy::tokenizer::fixture;
+use geopredict_policy::io::layout;
+use geopredict_policy::io::tokenizer::fixture;
 use geopredict_policy::{Pi0Policy, Policy, PolicyImage, PolicyObservation};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};

@@ -9,7 +9,7 @@
 //! `cargo bench -p geopredict-policy --bench pi0` (set PI0_BENCH_ITERS to change repetitions).
 
 use geopredict_policy::config::{Config, GeoConfig};
-use geopredict_policy::tokenizer::{fixture, Tokenizer};
+use geopredict_policy::io::tokenizer::{fixture, Tokenizer};
 use geopredict_policy::{CameraGeometry, Pi0Policy, Policy, PolicyImage, PolicyObservation};
 use std::path::PathBuf;
 use std::time::Instant;

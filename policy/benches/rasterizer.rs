@@ -13,7 +13,7 @@
 //! the machine shows in them (the minimum is printed beside the median, and the CPU time of
 //! all threads per run, which such load hardly changes).
 
-use geopredict_policy::rasterizer::{
+use geopredict_policy::geopredict::rasterizer::{
     render_depth, render_depth_backward, render_depth_saved, Camera, Gaussians,
 };
 use std::path::{Path, PathBuf};

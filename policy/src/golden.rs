@@ -10,9 +10,9 @@
 //! [`self_check`] runs the same computations on cases of our own (any dims, random weights and
 //! inputs) against the model in f64: our rounding at dims no reference set covers.
 
-use crate::checkpoint::Weights;
+use crate::io::checkpoint::Weights;
 use crate::config::Config;
-use crate::pi0::{Pi0, Pi0Inputs};
+use crate::model::pi0::{Pi0, Pi0Inputs};
 use anyhow::{anyhow, Context};
 use candle_core::{DType, Device, Tensor};
 use safetensors::{Dtype, SafeTensors};

@@ -3,27 +3,23 @@
 //! observations into [`PolicyObservation`]s through the evaluation protocol.
 //!
 //! Main types: [`Policy`] (the trait every policy implements), [`PolicyObservation`],
-//! [`PolicyOutput`], [`ZeroPolicy`] and [`Pi0Policy`] (pi0 in candle; modules `config`,
-//! `checkpoint`, `siglip`, `gemma`, `pi0`, `tokenizer`, `preprocess`, `golden`).
+//! [`PolicyOutput`], [`ZeroPolicy`] and [`Pi0Policy`] (pi0 in candle).
+//!
+//! Rooms, imports pointing down the list: `config` (the model's shape), `nn` (layers and
+//! kernels) and `preprocess` (openpi's input conventions) → `geopredict` (GeoPredict's heads,
+//! tracks, Gaussians, rasterizer) → `model` (SigLIP, Gemma, pi0) and `io` (checkpoint layouts,
+//! tokenizer) → `train`, `golden` and the policies (`Pi0Policy`, `ZeroPolicy`).
 
-pub mod checkpoint;
 pub mod config;
-pub mod fastmath;
-pub mod gemma;
-pub mod geopredict;
-pub mod golden;
-pub mod layers;
-pub mod layout;
-pub mod masks;
-pub mod pi0;
-mod policy;
+pub mod nn;
 pub mod preprocess;
-pub mod rasterizer;
-pub mod render_op;
-pub mod siglip;
-pub mod spatial;
-pub mod tokenizer;
-pub mod track;
+
+pub mod geopredict;
+pub mod io;
+pub mod model;
+
+pub mod golden;
+mod policy;
 pub mod train;
 mod zero;
 

@@ -2,14 +2,14 @@
 //!
 //! A checkpoint directory is ours (`config.json` in the golden format, `*.safetensors`,
 //! `norm_stats.json`, a SentencePiece `tokenizer.model`), lerobot's or openpi's PyTorch
-//! conversion: [`crate::layout`] recognises it and maps its config and norm stats. One `infer`
+//! conversion: [`crate::io::layout`] recognises it and maps its config and norm stats. One `infer`
 //! call runs the whole batch through one prefix pass and one set of denoising steps.
 
-use crate::checkpoint::Weights;
+use crate::io::checkpoint::Weights;
 use crate::config::Config;
-use crate::pi0::{Pi0, Pi0Inputs};
+use crate::model::pi0::{Pi0, Pi0Inputs};
 use crate::preprocess::{image_to_model, pad_to, NormStats};
-use crate::tokenizer::{Tokenizer, TOKENIZER_FILES};
+use crate::io::tokenizer::{Tokenizer, TOKENIZER_FILES};
 use crate::{Policy, PolicyObservation, PolicyOutput, Predictions};
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
@@ -25,7 +25,7 @@ pub struct Pi0Policy {
     pub norm_stats: Option<NormStats>,
     pub tokenizer: Option<Tokenizer>,
     /// The published layout the checkpoint folder was recognised as.
-    pub layout: crate::layout::Layout,
+    pub layout: crate::io::layout::Layout,
     /// Leading action dims returned (default [`ROBOT_ACTION_DIM`]).
     pub robot_action_dim: usize,
     /// GeoPredict only: also decode the Gaussians of the current step and render each env
@@ -52,7 +52,7 @@ impl Pi0Policy {
     /// PaliGemma's tokenizer apart from the weights).
     pub fn load_with_tokenizer(dir: &Path, tokenizer: Option<&Path>) -> Result<Self> {
         let dev = Device::Cpu;
-        let ckpt = crate::layout::open(dir)?;
+        let ckpt = crate::io::layout::open(dir)?;
         let cfg = ckpt.config;
         let weights = Weights::load(&ckpt.weight_files, &dev)?;
         let model = Pi0::new(&cfg, weights.into_var_builder(&dev))
@@ -234,24 +234,24 @@ impl Pi0Policy {
 impl Pi0Policy {
     /// GeoPredict's Gaussians of the current step (τ = 0, refined where the predicted
     /// keypoints are) rendered for every env camera.
-    fn predicted_depth(&self, st: &crate::pi0::PrefixState, tracks: &[Vec<[f32; 3]>], cameras: &[crate::CameraGeometry]) -> Result<Vec<crate::PredictedDepth>> {
+    fn predicted_depth(&self, st: &crate::model::pi0::PrefixState, tracks: &[Vec<[f32; 3]>], cameras: &[crate::CameraGeometry]) -> Result<Vec<crate::PredictedDepth>> {
         let (Some(geo), Some(layout)) = (&self.model.geo, &st.geo) else { return Ok(Vec::new()) };
         if geo.cfg.depth == crate::config::DepthSource::None {
             return Ok(Vec::new());
         }
         let now: Vec<[f32; 3]> = tracks.iter().map(|k| k[0]).collect();
         let params = geo.gaussians(&st.prefix_out, layout, 0, 0, &now)?.flatten_all()?.to_vec1::<f32>()?;
-        let gaussians = crate::render_op::unpack(&params);
+        let gaussians = crate::geopredict::render_op::unpack(&params);
         Ok(cameras
             .iter()
             .map(|c| {
-                let cam = crate::rasterizer::Camera {
+                let cam = crate::geopredict::rasterizer::Camera {
                     intrinsics: c.intrinsics,
-                    world_to_cam: crate::render_op::world_to_cam(&c.cam_to_world),
+                    world_to_cam: crate::geopredict::render_op::world_to_cam(&c.cam_to_world),
                     height: c.height,
                     width: c.width,
                 };
-                let r = crate::rasterizer::render_depth(&gaussians, &cam);
+                let r = crate::geopredict::rasterizer::render_depth(&gaussians, &cam);
                 crate::PredictedDepth { camera: c.name.clone(), height: c.height, width: c.width, depth_m: r.depth }
             })
             .collect())
@@ -281,7 +281,7 @@ mod tests {
         std::fs::copy(golden_dir().join("config.json"), dir.join("config.json")).unwrap();
         candle_core::safetensors::save(tensors, dir.join("model.safetensors")).unwrap();
         if tokenizer {
-            std::fs::write(dir.join("tokenizer.model"), crate::tokenizer::fixture::tiny_model_bytes()).unwrap();
+            std::fs::write(dir.join("tokenizer.model"), crate::io::tokenizer::fixture::tiny_model_bytes()).unwrap();
         }
         dir
     }

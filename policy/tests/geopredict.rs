@@ -9,12 +9,12 @@ mod common;
 use candle_core::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use common::randn;
-use geopredict_policy::checkpoint::{safetensors_files, Weights};
+use geopredict_policy::io::checkpoint::{safetensors_files, Weights};
 use geopredict_policy::config::{Config, GeoConfig};
 use geopredict_policy::geopredict::{DepthTarget, GeoTargets};
-use geopredict_policy::pi0::Pi0Inputs;
-use geopredict_policy::rasterizer::Camera;
-use geopredict_policy::render_op::world_to_cam;
+use geopredict_policy::model::pi0::Pi0Inputs;
+use geopredict_policy::geopredict::rasterizer::Camera;
+use geopredict_policy::geopredict::render_op::world_to_cam;
 use geopredict_policy::train::Trainable;
 use std::path::PathBuf;
 

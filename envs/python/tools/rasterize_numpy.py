@@ -1,4 +1,4 @@
-"""NumPy reference of geopredict-eval's depth rasterizer forward (policy/src/rasterizer.rs), the
+"""NumPy reference of geopredict-eval's depth rasterizer forward (policy/src/geopredict/rasterizer.rs), the
 3DGS rule with the constants of issue 4: camera-space centre t = W mu + b (skipped when
 t_z <= 0.01), Sigma' = J W R S S^T R^T W^T J^T + 0.3 I, centre (fx t_x/t_z + cx, fy t_y/t_z + cy),
 pixel (r, c) at (c + 0.5, r + 0.5), alpha = min(0.99, o exp(-q/2)), alpha < 1/255 skipped, front
@@ -11,7 +11,7 @@ IN holds `render-depth`'s inputs (means, quats, scales, opacities, K, world_to_c
 grad_depth is ignored). Prints the forward time (median of N runs, default 3) and, with --out,
 writes `depth` and `alpha` [H, W] (f32). Everything is float32 in the Rust code's order of
 operations (sums left to right, transmittance and depth accumulated sequentially) and with the
-rule's own exp (exp_f32 in rasterizer.rs, mirrored here), so the results match the Rust ones
+rule's own exp (exp_f32 in policy/src/geopredict/rasterizer.rs, mirrored here), so the results match the Rust ones
 bit for bit except where NumPy's float32 log (in the 1/255 cut) rounds unlike libm's.
 
 Vectorised: the projection over all Gaussians at once; compositing per 16x16 tile over chunks
@@ -35,7 +35,7 @@ MAX_ALPHA = F(0.99)
 MIN_ALPHA = F(1.0) / F(255.0)
 MIN_T = F(1e-4)
 TILE = 16
-# The rule's exp (exp_f32 in rasterizer.rs): Cody-Waite reduction and a Taylor polynomial,
+# The rule's exp (exp_f32 in policy/src/geopredict/rasterizer.rs): Cody-Waite reduction and a Taylor polynomial,
 # float32 mul/add only, so that it rounds exactly as the Rust code does.
 EXP_LO, EXP_HI = F(-87.0), F(88.0)
 ROUND_MAGIC = F(12582912.0)

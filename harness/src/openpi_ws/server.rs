@@ -336,9 +336,9 @@ pub fn run(args: &ServeArgs) -> Result<()> {
     anyhow::ensure!(args.idle_timeout >= 1, "--idle-timeout must be at least 1 second");
     anyhow::ensure!((1..=1024).contains(&args.max_message_mb), "--max-message-mb must be 1..=1024");
     anyhow::ensure!(args.api_key.as_deref() != Some(""), "--api-key (or GEOPREDICT_API_KEY) is empty; give a key or leave it unset");
-    crate::run::check_noise_scale(args.noise_scale)?;
-    let policy = crate::run::load_policy(&args.policy, args.checkpoint.as_deref(), args.tokenizer.as_deref(), args.no_normalize, false, args.noise_scale)?;
-    let hash = crate::run::checkpoint_hash(args.checkpoint.as_deref(), args.tokenizer.as_deref())?;
+    crate::policies::check_noise_scale(args.noise_scale)?;
+    let policy = crate::policies::load_policy(&args.policy, args.checkpoint.as_deref(), args.tokenizer.as_deref(), args.no_normalize, false, args.noise_scale)?;
+    let hash = crate::policies::checkpoint_hash(args.checkpoint.as_deref(), args.tokenizer.as_deref())?;
     let listener = TcpListener::bind((args.host.as_str(), args.port)).with_context(|| format!("cannot listen on {}:{}; choose another --port", args.host, args.port))?;
     let addr = listener.local_addr()?;
     let text = |s: Option<String>| s.map_or(Value::Nil, Value::from);

@@ -11,9 +11,9 @@
 //! `Lin` keeps a transposed copy of each weight, so a model must be rebuilt with
 //! [`Trainable::model`] after every optimiser step.
 
-use crate::checkpoint::{safetensors_files, Weights};
+use crate::io::checkpoint::{safetensors_files, Weights};
 use crate::config::{Config, GeoConfig};
-use crate::pi0::Pi0;
+use crate::model::pi0::Pi0;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use rand::SeedableRng;

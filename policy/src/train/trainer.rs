@@ -8,10 +8,10 @@
 use super::adamw::{AdamW, AdamWConfig};
 use super::schedule::Schedule;
 use super::Trainable;
-use crate::checkpoint::Weights;
+use crate::io::checkpoint::Weights;
 use crate::config::Config;
 use crate::geopredict::{total_loss, GeoLoss, GeoNorm, GeoTargets};
-use crate::pi0::{Pi0, Pi0Inputs};
+use crate::model::pi0::{Pi0, Pi0Inputs};
 use anyhow::Context;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use safetensors::tensor::{Dtype, TensorView};
@@ -155,7 +155,7 @@ pub struct Trainer {
     pub seconds: PhaseSeconds,
 }
 
-use crate::checkpoint::TRAIN_STATE_FILE as STATE_FILE;
+use crate::io::checkpoint::TRAIN_STATE_FILE as STATE_FILE;
 const MODEL_FILE: &str = "model.safetensors";
 
 impl Trainer {
@@ -209,14 +209,14 @@ impl Trainer {
             counts = counts.add(LossNorm::of(&model, b)?);
         }
         let vars = &self.vars;
-        let raster_before = crate::render_op::raster_seconds();
+        let raster_before = crate::geopredict::render_op::raster_seconds();
         let parts: Vec<ShardResult> = if shards.len() == 1 {
             vec![shard_gradients(&model, vars, &shards[0], &counts)?]
         } else {
             shards.par_iter().map(|b| shard_gradients(&model, vars, b, &counts)).collect::<Result<_>>()?
         };
         let optimizer_start = std::time::Instant::now();
-        self.seconds.rasterizer += crate::render_op::raster_seconds() - raster_before;
+        self.seconds.rasterizer += crate::geopredict::render_op::raster_seconds() - raster_before;
         let mut losses = [0f32; 4];
         let mut grads: Vec<Option<Tensor>> = vec![None; vars.len()];
         for (l, g, [forward, backward]) in parts {
