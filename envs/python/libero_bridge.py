@@ -69,7 +69,7 @@ class LiberoTaskEnv:
     """One LIBERO task in one OffScreenRenderEnv, reset per episode to a fixed init state."""
 
     def __init__(self, benchmark_name, task_index, render_size, cameras, hard_reset, fast_render,
-                 init_states_file=None, instruction_task=None):
+                 init_states_file=None, instruction_task=None, bddl_instruction=False):
         from libero.libero import get_libero_path
         from libero.libero.envs.env_wrapper import ControlEnv
 
@@ -114,6 +114,11 @@ class LiberoTaskEnv:
             camera_depths=rendering,
             hard_reset=hard_reset,
         )
+        if bddl_instruction and instruction_task is None:
+            # A suite whose perturbation is the words (LIBERO-PRO's `_lan`, `_task`) keeps the
+            # original file names, so the task language read from them is the original's; the
+            # perturbed instruction is the scene file's own `(:language ...)`.
+            self.instruction = self.env.language_instruction
         if fast_render and rendering:
             self._fast_render()
         # Which frames render (see `_switchable_rgb`): set per request by `configure_rendering`.

@@ -36,6 +36,7 @@ impl<'py> LiberoEnv<'py> {
                 spec.fast_render,
                 init_file,
                 spec.instruction_task,
+                spec.bddl_instruction,
             ))
             .map_err(|e| py_error(py, e))
             .with_context(|| format!("building the LIBERO env for {} task {}", spec.benchmark, spec.task_index))?;

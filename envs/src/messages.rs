@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever a message changes shape; a worker of another version is refused.
-pub const WORKER_PROTOCOL_VERSION: u32 = 8;
+pub const WORKER_PROTOCOL_VERSION: u32 = 9;
 
 /// Which LIBERO task an env is built for, and how it renders. Equal specs share one env.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,6 +31,11 @@ pub struct EnvSpec {
     /// `--instruction-shift`, which asks whether the policy follows the words or the scene.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub instruction_task: Option<usize>,
+    /// Prompt with the scene file's own `(:language ...)` instead of the task language LIBERO
+    /// reads from the file name (openpi's and lerobot's prompt): a LIBERO-PRO suite whose
+    /// perturbation is the instruction (`Suite::instruction = "bddl"`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub bddl_instruction: bool,
 }
 
 /// Start an episode: (re)build the env if the spec changed, reset, wait steps.

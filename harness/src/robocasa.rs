@@ -384,6 +384,7 @@ impl RoboCasaRun {
                 };
                 plan.push(EpisodePlan {
                     suite: "robocasa".into(),
+                    axis: None,
                     env: EnvSpec {
                         benchmark: "robocasa".into(),
                         task_index,
@@ -393,6 +394,7 @@ impl RoboCasaRun {
                         fast_render: false,
                         init_states_file: None,
                         instruction_task: None,
+                        bddl_instruction: false,
                     },
                     init_state_index: trial,
                     seed,

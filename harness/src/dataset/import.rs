@@ -97,6 +97,7 @@ pub fn run(args: &ImportArgs) -> Result<DatasetInfo> {
                 fast_render: protocol.fast_render,
                 init_states_file: None,
                 instruction_task: None,
+                bddl_instruction: suite.bddl_instruction(),
             };
             pool.send(0, &ToWorker::Replay(ReplayRequest { env, file: file.clone(), demo_index }));
             let FromWorker::Replayed(r) = answer(&pool, &format!("replaying {} {demo}", file.display()))? else {

@@ -247,6 +247,46 @@ pub struct Suite {
     pub benchmark: String,
     pub tasks: usize,
     pub init_states: usize,
+    /// A perturbed suite (LIBERO-PRO): the suite it perturbs, whose step limits every
+    /// protocol applies to it, and the perturbation axis (LIBERO-PRO's own benchmark suffix).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub original: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
+    /// `"none"`: the suite's scenes have no fixtures (measured, docs/robustness.md), so a
+    /// protocol that places fixtures by a table places none and needs no table for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fixtures: Option<String>,
+    /// `"bddl"`: prompt with the scene file's own `(:language ...)`, for the axes whose
+    /// perturbation is the instruction (LIBERO-PRO's `_lan`, `_task`: their files keep the
+    /// original names, from which LIBERO reads the task language openpi prompts with).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub instruction: Option<String>,
+    /// What the installed LIBERO package lacks for this suite (scene files, init states,
+    /// meshes): such a suite is refused by name before anything starts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub missing: Option<String>,
+}
+
+impl Suite {
+    /// The benchmark whose step limits the protocols give this suite: its original's, for a
+    /// perturbed suite (LIBERO-PRO keeps the original task and its horizon).
+    pub fn limits_benchmark(&self) -> Result<String> {
+        match &self.original {
+            None => Ok(self.benchmark.clone()),
+            Some(o) => Ok(resolve_suites(o).with_context(|| format!("suite {} names original {o}", self.name))?[0].benchmark.clone()),
+        }
+    }
+
+    /// Whether episodes are prompted with the scene file's own instruction.
+    pub fn bddl_instruction(&self) -> bool {
+        self.instruction.as_deref() == Some("bddl")
+    }
+
+    /// Whether a protocol's fixture table is needed for this suite's scenes.
+    pub fn has_fixtures(&self) -> bool {
+        self.fixtures.as_deref() != Some("none")
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -265,12 +305,15 @@ struct SuitesFile {
 pub fn resolve_suites(name: &str) -> Result<Vec<Suite>> {
     let file: SuitesFile = toml::from_str(SUITES_TOML).expect("tasks/suites.toml is valid");
     if let Some(s) = file.suite.iter().find(|s| s.name == name) {
+        if let Some(missing) = &s.missing {
+            bail!("suite {name} ({}) cannot run from the installed LIBERO package: {missing} (docs/robustness.md lists the suites that run)", s.benchmark);
+        }
         return Ok(vec![s.clone()]);
     }
     if let Some(g) = file.group.iter().find(|g| g.name == name) {
         return Ok(g.members.iter().map(|m| file.suite.iter().find(|s| &s.name == m).expect("group member exists").clone()).collect());
     }
-    let mut valid: Vec<&str> = file.suite.iter().map(|s| s.name.as_str()).collect();
+    let mut valid: Vec<&str> = file.suite.iter().filter(|s| s.missing.is_none()).map(|s| s.name.as_str()).collect();
     valid.extend(file.group.iter().map(|g| g.name.as_str()));
     valid.push("robocasa");
     bail!("unknown suite {name:?}; valid: {}", valid.join(", "))
@@ -401,4 +444,35 @@ mod tests {
         let err = resolve_suites("libero-90").unwrap_err().to_string();
         assert!(err.contains("libero-spatial") && err.contains("libero-long") && err.contains("libero"), "{err}");
     }
+
+    #[test]
+    fn perturbed_suites_name_their_original_and_axis_and_refuse_what_cannot_run() {
+        let file: SuitesFile = toml::from_str(SUITES_TOML).unwrap();
+        for s in &file.suite {
+            assert!(s.fixtures.is_none() || s.fixtures.as_deref() == Some("none"), "{}: fixtures is \"none\" or absent", s.name);
+            assert!(s.instruction.is_none() || s.instruction.as_deref() == Some("bddl"), "{}: instruction is \"bddl\" or absent", s.name);
+            assert_eq!(s.original.is_some(), s.axis.is_some(), "{}: a perturbed suite names both", s.name);
+            if s.original.is_some() {
+                let original = &resolve_suites(s.original.as_ref().unwrap()).unwrap()[0];
+                assert!(original.original.is_none(), "{}: perturbs an original suite", s.name);
+                assert!(s.benchmark.starts_with(&original.benchmark), "{}: LIBERO-PRO names it after {}", s.name, original.benchmark);
+            }
+        }
+        for g in &file.group {
+            for m in &g.members {
+                assert!(resolve_suites(m).is_ok(), "group {} has a member that cannot run: {m}", g.name);
+            }
+        }
+        let swap = &resolve_suites("libero-object-swap").unwrap()[0];
+        assert_eq!((swap.benchmark.as_str(), swap.axis.as_deref(), swap.limits_benchmark().unwrap().as_str()), ("libero_object_swap", Some("swap"), "libero_object"));
+        assert!(!swap.has_fixtures() && resolve_suites("libero-object").unwrap()[0].has_fixtures());
+        let err = resolve_suites("libero-object-with-red-stick").unwrap_err().to_string();
+        assert!(err.contains("red_sticker.xml") && err.contains("docs/robustness.md"), "{err}");
+        let err = resolve_suites("libero-object-env").unwrap_err().to_string();
+        assert!(err.contains("without its scene files"), "{err}");
+        let err = resolve_suites("libero-100").unwrap_err().to_string();
+        assert!(err.contains("libero-object-swap") && !err.contains("libero-object-env"), "lists the runnable suites only: {err}");
+        assert_eq!(resolve_suites("libero-object-pro").unwrap().len(), 6);
+    }
+
 }

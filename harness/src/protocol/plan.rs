@@ -14,6 +14,8 @@ use super::{Protocol, Suite};
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodePlan {
     pub suite: String,
+    /// A perturbed suite's axis (`Suite::axis`), carried into the record.
+    pub axis: Option<String>,
     pub env: EnvSpec,
     pub init_state_index: usize,
     pub seed: u64,
@@ -53,8 +55,11 @@ pub fn plan_episodes(
             Some(t) => t.to_vec(),
             None => (0..suite.tasks).collect(),
         };
-        let max_steps = protocol.max_steps(&suite.benchmark)?;
-        let fixture_table = protocol.fixture_table(&suite.benchmark)?;
+        let max_steps = protocol.max_steps(&suite.limits_benchmark()?)?;
+        let fixture_table = match suite.has_fixtures() {
+            true => protocol.fixture_table(&suite.benchmark)?,
+            false => None,
+        };
         for &task_index in &task_list {
             let env = EnvSpec {
                 benchmark: suite.benchmark.clone(),
@@ -65,10 +70,12 @@ pub fn plan_episodes(
                 fast_render: protocol.fast_render,
                 init_states_file: init_states_file.map(|f| init_states_file_for(f, task_index)),
                 instruction_task: None,
+                bddl_instruction: suite.bddl_instruction(),
             };
             for init_state_index in init_states.clone() {
                 plan.push(EpisodePlan {
                     suite: suite.name.clone(),
+                    axis: suite.axis.clone(),
                     env: env.clone(),
                     init_state_index,
                     seed: protocol.episode_seed(init_state_index),
@@ -167,4 +174,21 @@ mod tests {
         assert_ne!(noise_seed(&plan[0], 3), noise_seed(&plan[0], 4));
         assert_ne!(noise_seed(&plan[0], 0), noise_seed(&plan[1], 0));
     }
+
+    #[test]
+    fn a_perturbed_suite_runs_under_its_originals_step_limits_without_a_fixture_table() {
+        for name in ["openpi", "lerobot", "libero-official"] {
+            let p = Protocol::load(name).unwrap();
+            let plan = plan_episodes(&p, &resolve_suites("libero-object-task").unwrap(), Some(&[3]), 0..2, None).unwrap();
+            assert_eq!(plan[0].max_steps, p.max_steps("libero_object").unwrap(), "{name}");
+            assert_eq!((plan[0].env.benchmark.as_str(), plan[0].suite.as_str(), plan[0].axis.as_deref()), ("libero_object_task", "libero-object-task", Some("task")));
+            assert!(plan.iter().all(|e| e.fixtures.is_empty()));
+        }
+        // The originals keep their own tables; no perturbed suite borrows one.
+        let openpi = Protocol::load("openpi").unwrap();
+        assert!(openpi.fixture_table("libero_object_task").is_err());
+        let original = plan_episodes(&openpi, &resolve_suites("libero-goal").unwrap(), Some(&[2]), 3..4, None).unwrap();
+        assert!(!original[0].fixtures.is_empty() && original[0].axis.is_none());
+    }
+
 }

@@ -67,6 +67,9 @@ pub enum FailureKind {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     pub suite: String,
+    /// A perturbed suite's axis (LIBERO-PRO's benchmark suffix: `swap`, `lan`, `with_mug`, ...).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
     pub benchmark: String,
     pub task_index: usize,
     pub task_name: String,
@@ -488,6 +491,7 @@ pub(crate) mod tests {
     pub(crate) fn record(task: usize, init: usize, success: bool) -> EpisodeRecord {
         EpisodeRecord {
             suite: "libero-object".into(),
+            axis: None,
             benchmark: "libero_object".into(),
             task_index: task,
             task_name: format!("task{task}"),

@@ -701,6 +701,7 @@ impl Orchestrator<'_> {
         let task = ep.task.clone().unwrap_or(TaskInfo { name: String::new(), instruction: String::new(), num_init_states: 0 });
         EpisodeRecord {
             suite: ep.plan.suite.clone(),
+            axis: ep.plan.axis.clone(),
             benchmark: ep.plan.env.benchmark.clone(),
             task_index: ep.plan.env.task_index,
             task_name: task.name,
