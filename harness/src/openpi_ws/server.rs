@@ -144,7 +144,11 @@ fn refuse_busy(mut stream: TcpStream, max: usize) {
     let mut head = [0u8; 4096];
     let _ = stream.read(&mut head);
     let body = format!("the policy server has its --max-connections {max} clients connected; retry later\n");
-    let _ = write!(stream, "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nRetry-After: 5\r\nConnection: close\r\n\r\n{body}", body.len());
+    // One write: `write!` on a bare stream sends each formatted piece as its own segment, and a
+    // client that parses the response as soon as its headers arrive (tungstenite does) then
+    // sees an empty body.
+    let response = format!("HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nRetry-After: 5\r\nConnection: close\r\n\r\n{body}", body.len());
+    let _ = stream.write_all(response.as_bytes());
     let _ = stream.shutdown(std::net::Shutdown::Write);
 }
 
